@@ -1,0 +1,43 @@
+"""The `forewarn` command. Each subcommand lives beside the code it drives and registers itself;
+modules are imported lazily so that `forewarn --help` stays fast and a missing optional part only
+breaks its own subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand name -> module that defines `add_arguments(parser)` and `run(args)`; help text
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "train-world-model": ("models.train_world_model", "train the RSSM world model on an HDF5 dataset"),
+    "train-narrator": ("models.train_narrator", "train projector + LoRA narrator and write a bundle"),
+    "eval": ("models.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
+    "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
+    "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),
+    "openapi": ("service.openapi_cmd", "print the OpenAPI document of the HTTP app as YAML"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="forewarn", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (_, help_text) in SUBCOMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
+        parser.parse_args(argv)  # prints help or the unknown-command error and exits
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[argv[0]][0])
+    cmd_parser = argparse.ArgumentParser(prog=f"forewarn {argv[0]}", description=SUBCOMMANDS[argv[0]][1])
+    module.add_arguments(cmd_parser)
+    args = cmd_parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
