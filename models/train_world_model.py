@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,7 @@ import torch
 from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .data import Episode, WindowSampler, dataset_info, load_episodes, split_episodes
+from .data import DataFileError, Episode, WindowSampler, dataset_info, load_episodes, split_episodes
 from .normalize import MinMax
 from .world_model import PRESETS, WorldModel, WorldModelConfig
 
@@ -53,7 +54,7 @@ def train_step(model: WorldModel, optimizer: torch.optim.Optimizer, batch: dict,
     loss.backward()
     terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), clip))
     optimizer.step()
-    terms["loss"] = float(loss)
+    terms["loss"] = loss.item()
     return terms
 
 
@@ -91,7 +92,7 @@ def open_loop_errors(model: WorldModel, episodes: list[Episode], horizon: int, c
     decoded = model.decode(latents[:, 1:])
     real = torch.cat([images[c][:, context:] for c in cams], -1).float() / 255
     imagined = torch.cat([decoded[c].cpu() for c in cams], -1).float() / 255
-    last = real.new_tensor(torch.cat([images[c][:, context - 1:context] for c in cams], -1).float() / 255)
+    last = torch.cat([images[c][:, context - 1:context] for c in cams], -1).float() / 255
     mse = (imagined - real).square().mean((0, 2, 3, 4))
     copy = (last - real).square().mean((0, 2, 3, 4))
     model.train()
@@ -195,8 +196,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
-    report = train(args.data, args.out, args.preset, args.steps, args.batch, args.lr, args.seq_len,
-                   args.val_fraction, args.seed, args.checkpoint_every, args.device, args.resume)
+    try:
+        report = train(args.data, args.out, args.preset, args.steps, args.batch, args.lr, args.seq_len,
+                       args.val_fraction, args.seed, args.checkpoint_every, args.device, args.resume)
+    except DataFileError as e:
+        print(f"error: bad dataset: {e}", file=sys.stderr)
+        return 2
     ol = report["open_loop_mean"]
     print(f"done in {time.time() - t0:.0f} s; open-loop image MSE: model {ol['model']:.5f} vs copy-last "
           f"{ol['copy_last']:.5f}; wrote {args.out}/world_model.safetensors, open_loop.png, training_report.json")
