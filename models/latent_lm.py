@@ -252,12 +252,12 @@ class LatentLM(nn.Module):
         cache = DynamicCache()
         if skip:
             prefix = torch.tensor([list(seqs[0][:skip])], device=self.device)
-            self.model(input_ids=prefix, past_key_values=cache, use_cache=True)
+            self.model(input_ids=prefix, cache=cache, use_cache=True)
             cache.batch_repeat_interleave(B)
         embeds, mask, positions = self._batch_inputs(seqs, skip, latents, latent_starts)
         attn = torch.cat([torch.ones(B, skip, dtype=mask.dtype, device=self.device), mask], 1)
         out = self.model(inputs_embeds=embeds, attention_mask=attn, position_ids=positions,
-                         past_key_values=cache, use_cache=True, logits_to_keep=1)
+                         cache=cache, use_cache=True, logits_to_keep=1)
         return out.logits[:, -1].float(), cache, attn, positions[:, -1]
 
     def _greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32) -> list[str]:
@@ -275,7 +275,7 @@ class LatentLM(nn.Module):
             attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=self.device)], 1)
             pos = pos + 1
             logits = self.model(input_ids=nxt[:, None], attention_mask=attn, position_ids=pos[:, None],
-                                past_key_values=cache, use_cache=True).logits[:, -1].float()
+                                cache=cache, use_cache=True).logits[:, -1].float()
         out = []
         for row in torch.stack(tokens, 1).tolist():
             cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
