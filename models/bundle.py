@@ -1,0 +1,240 @@
+"""Model bundle (DESIGN §7): one directory holding everything the service needs, checked on load.
+
+    bundle.json              manifest: format, name, creation time, observation/action specs with
+                             normalisation stats, world-model config, LM backbone reference, projector
+                             and LoRA config, verifier choice, prompt templates, sha256 of every file
+    world_model.safetensors  + world_model.json
+    projector.safetensors    latent_dim -> LM hidden
+    adapter/                 the narrator LoRA (a standard peft adapter directory)
+    verifier_adapter/        the verifier LoRA (optional: the verifier may be the narrator, the bare
+                             backbone, or an OpenAI-compatible endpoint)
+    backbone/                optional: an HF model directory shipped inside the bundle (tiny test LMs)
+
+Only safetensors and JSON are read; nothing is unpickled. A bundle whose files changed, went missing,
+or whose world model does not match the projector refuses to load, naming what is wrong."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+
+from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone
+from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM
+from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
+
+FORMAT = "forewarn-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "bundle.json"
+PROJECTOR_FILE = "projector.safetensors"
+ADAPTER_DIR = "adapter"
+VERIFIER_DIR = "verifier_adapter"
+BACKBONE_DIR = "backbone"
+
+
+class BundleError(ValueError):
+    """The bundle cannot be used; the message names the file or field at fault."""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _hash_tree(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): sha256_file(p)
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != MANIFEST}
+
+
+def _verifier_from_spec(spec: dict, prompts: dict) -> str | ChatVerifier:
+    kind = spec.get("kind")
+    if kind in VERIFIER_KINDS:
+        return kind
+    if kind == "openai":
+        missing = [k for k in ("base_url", "model") if not spec.get(k)]
+        if missing:
+            raise BundleError(f"verifier.{missing[0]}: required for an 'openai' verifier")
+        key = os.environ.get(spec["api_key_env"]) if spec.get("api_key_env") else None
+        return ChatVerifier(spec["base_url"], spec["model"], key, spec.get("timeout_s", 30.0), prompts)
+    raise BundleError(f"verifier.kind: {kind!r} is not one of {[*VERIFIER_KINDS, 'openai']}")
+
+
+@dataclass
+class Bundle:
+    path: Path
+    manifest: dict
+    world_model: WorldModel
+    lm: LatentLM
+
+    @property
+    def bundle_id(self) -> str:
+        return f"{self.manifest['name']}@{self.manifest['id']}"
+
+    # ------------------------------------------------------------------ writing
+    @staticmethod
+    def write(out_dir: Path, world_model: WorldModel, lm: LatentLM, name: str, backbone: str,
+              action_horizon: int = 64, verifier: dict | None = None, extra: dict | None = None,
+              backbone_dir: Path | None = None) -> Path:
+        """Write a complete bundle atomically (a half-written bundle never appears under out_dir).
+        `backbone` is the reference stored in the manifest; `backbone_dir` (optional) is copied in as
+        backbone/ and referenced relatively. `verifier` defaults to the verifier adapter when `lm` has
+        one, else the narrator."""
+        out_dir = Path(out_dir)
+        tmp = out_dir.with_name(out_dir.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        world_model.save(tmp)
+        lm.save_projector(tmp / PROJECTOR_FILE)
+        lm.save_adapter("narrator", tmp / ADAPTER_DIR)
+        has_verifier = hasattr(lm.model, "peft_config") and "verifier" in lm.model.peft_config
+        if has_verifier:
+            lm.save_adapter("verifier", tmp / VERIFIER_DIR)
+        verifier = verifier or {"kind": "verifier" if has_verifier else "narrator"}
+        if verifier["kind"] == "verifier" and not has_verifier:
+            raise BundleError("verifier.kind: 'verifier' needs a verifier adapter on the LM")
+        if backbone_dir is not None:
+            shutil.copytree(backbone_dir, tmp / BACKBONE_DIR)
+            backbone = BACKBONE_DIR
+        cfg, wm_meta = world_model.cfg, world_model.manifest()
+        manifest = {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "name": name,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "observation": {"cameras": list(cfg.cameras), "image_size": cfg.image_size,
+                            "proprio_dim": cfg.proprio_dim,
+                            "proprio_normalization": wm_meta["normalization"]["proprio"]},
+            "action": {"dim": cfg.action_dim, "horizon": action_horizon,
+                       "normalization": wm_meta["normalization"]["action"]},
+            "world_model": {"weights": WEIGHTS_FILE, "config_file": CONFIG_FILE, "config": cfg.to_json(),
+                            "latent_dim": world_model.latent_dim},
+            "lm": {"backbone": backbone, "hidden_size": lm.hidden, "n_latents": lm.n_latents,
+                   "projector": {"file": PROJECTOR_FILE, "in_dim": lm.latent_dim, "out_dim": lm.hidden},
+                   "lora": lm.lora.to_json(), "adapter": ADAPTER_DIR,
+                   "verifier_adapter": VERIFIER_DIR if has_verifier else None,
+                   "prompts": lm.prompts},
+            "verifier": verifier,
+            **({"training": extra} if extra else {}),
+        }
+        manifest["files"] = _hash_tree(tmp)
+        manifest["id"] = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()[:12]
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+        return out_dir
+
+    # ------------------------------------------------------------------ loading
+    @staticmethod
+    def read_manifest(path: Path) -> dict:
+        """bundle.json after checking the format and every file's presence and sha256."""
+        path = Path(path)
+        mpath = path / MANIFEST
+        if not mpath.is_file():
+            raise BundleError(f"{path}: not a bundle ({MANIFEST} missing)")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            raise BundleError(f"{mpath}: not valid JSON ({e})") from e
+        if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+            raise BundleError(f"{mpath}: format {manifest.get('format')!r} version "
+                              f"{manifest.get('format_version')!r}, expected {FORMAT!r} {FORMAT_VERSION}")
+        for key in ("name", "files", "world_model", "lm", "verifier"):
+            if key not in manifest:
+                raise BundleError(f"{mpath}: field {key!r} missing")
+        files = manifest["files"]
+        for rel, digest in files.items():
+            f = path / rel
+            if not f.is_file():
+                raise BundleError(f"{path}: file {rel} listed in {MANIFEST} is missing")
+            if sha256_file(f) != digest:
+                raise BundleError(f"{path}: file {rel} was changed (sha256 differs from {MANIFEST})")
+        lm = manifest["lm"]
+        required = [manifest["world_model"]["weights"], manifest["world_model"]["config_file"],
+                    lm["projector"]["file"], f"{lm['adapter']}/adapter_config.json"]
+        if lm.get("verifier_adapter"):
+            required.append(f"{lm['verifier_adapter']}/adapter_config.json")
+        for rel in required:
+            if rel not in files:
+                raise BundleError(f"{path}: required file {rel} is not in the bundle")
+        return manifest
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: dict | None = None,
+             merge: bool = False) -> Bundle:
+        """Load and check a bundle. `verifier` overrides the manifest's choice (service settings);
+        `merge` folds the narrator LoRA into the backbone (only when the verifier does not need the
+        unmodified backbone or a second adapter)."""
+        path = Path(path)
+        device = torch.device(device) if device is not None else default_device()
+        manifest = cls.read_manifest(path)
+        wm_spec, lm_spec = manifest["world_model"], manifest["lm"]
+        # dimensions first, from the files themselves: cheap, and a mismatch says exactly what is wrong
+        wm_cfg = WorldModelConfig.from_json(json.loads((path / wm_spec["config_file"]).read_text())["config"])
+        with safe_open(str(path / lm_spec["projector"]["file"]), "pt") as f:
+            if "weight" not in f.keys():
+                raise BundleError(f"{path}: {lm_spec['projector']['file']} holds no 'weight' tensor")
+            out_dim, in_dim = f.get_slice("weight").get_shape()
+        if in_dim != wm_cfg.latent_dim:
+            raise BundleError(f"{path}: the world model's latent_dim is {wm_cfg.latent_dim} but the projector "
+                              f"takes {in_dim}-dim latents; they were not trained together")
+        world_model = WorldModel.from_files(path / wm_spec["weights"], path / wm_spec["config_file"], device)
+        model, tokenizer = load_backbone(lm_spec["backbone"], device, base_dir=path)
+        hidden = model.get_input_embeddings().embedding_dim
+        if out_dim != hidden:
+            raise BundleError(f"{path}: the projector writes {out_dim}-dim embeddings but the backbone "
+                              f"{lm_spec['backbone']!r} has hidden size {hidden}")
+        prompts = lm_spec.get("prompts") or {}
+        verifier_spec = verifier or manifest["verifier"]
+        chosen = _verifier_from_spec(verifier_spec, prompts)
+        verifier_dir = path / lm_spec["verifier_adapter"] if lm_spec.get("verifier_adapter") else None
+        if chosen == "verifier" and verifier_dir is None:
+            raise BundleError(f"{path}: verifier.kind is 'verifier' but the bundle has no verifier adapter")
+        lm = LatentLM.load(model, tokenizer, in_dim, path / lm_spec["adapter"], path / lm_spec["projector"]["file"],
+                           verifier_dir if chosen == "verifier" else None, n_latents=lm_spec.get("n_latents", 16),
+                           prompts=prompts, verifier=chosen)
+        if merge:
+            lm.merge()
+        return cls(path, manifest, world_model, lm)
+
+
+def tiny_backbone(out_dir: Path, seed: int = 0, hidden: int = 64, layers: int = 2) -> Path:
+    """A randomly initialised tiny Llama with SmolLM2's real tokenizer and chat template."""
+    from transformers import AutoTokenizer, LlamaConfig, LlamaForCausalLM
+
+    tokenizer = AutoTokenizer.from_pretrained(ensure_builtin(DEFAULT_BACKBONE))
+    cfg = LlamaConfig(vocab_size=len(tokenizer), hidden_size=hidden, intermediate_size=2 * hidden,
+                      num_hidden_layers=layers, num_attention_heads=4, num_key_value_heads=2,
+                      max_position_embeddings=2048, tie_word_embeddings=True,
+                      bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                      pad_token_id=tokenizer.pad_token_id)
+    torch.manual_seed(seed)
+    LlamaForCausalLM(cfg).save_pretrained(out_dir)
+    tokenizer.save_pretrained(out_dir)
+    return Path(out_dir)
+
+
+def make_tiny_bundle(out_dir: str | Path, seed: int = 0) -> Path:
+    """A complete valid bundle with a tiny random world model and a tiny random Llama LM (real SmolLM2
+    tokenizer), both adapters randomly initialised so that they change the logits: for fast tests."""
+    out_dir = Path(out_dir)
+    torch.manual_seed(seed)
+    world_model = WorldModel(WorldModelConfig.preset("tiny")).eval()
+    scratch = out_dir.with_name(out_dir.name + ".backbone")
+    shutil.rmtree(scratch, ignore_errors=True)
+    tiny_backbone(scratch, seed)
+    model, tokenizer = load_backbone(str(scratch), "cpu")
+    torch.manual_seed(seed)
+    lm = LatentLM.create(model, tokenizer, world_model.latent_dim, random_init=True)
+    Bundle.write(out_dir, world_model, lm, name=f"tiny-{seed}", backbone=BACKBONE_DIR, backbone_dir=scratch,
+                 extra={"note": "random weights, for tests"})
+    shutil.rmtree(scratch, ignore_errors=True)
+    return out_dir
