@@ -34,7 +34,7 @@ class TrainConfig:
 # it converges within a session.
 TRAIN_PRESETS = {
     "paper": TrainConfig(steps=100_000, batch=16, lr=1e-4),
-    "small": TrainConfig(steps=3000, batch=8, lr=3e-4),
+    "small": TrainConfig(steps=1500, batch=4, lr=3e-4),
     "tiny": TrainConfig(steps=200, batch=4, lr=1e-3),
 }
 
