@@ -126,7 +126,7 @@ class LatentLM(nn.Module):
         lora = LoraSettings(cfg.r, cfg.lora_alpha, cfg.lora_dropout, tuple(sorted(cfg.target_modules)))
         lm = cls(peft_model.eval(), tokenizer, latent_dim, lora=lora, **kw)
         lm.load_projector(projector_path)
-        return lm
+        return lm.eval()
 
     def load_projector(self, path: Path) -> None:
         state = load_file(str(path))
@@ -145,7 +145,7 @@ class LatentLM(nn.Module):
         out_dir = Path(out_dir)
         tmp = out_dir.with_name(out_dir.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
-        self.model.save_pretrained(str(tmp), selected_adapters=[name])
+        self.model.save_pretrained(str(tmp), selected_adapters=[name], save_embedding_layers=False)
         src = tmp / name if (tmp / name).is_dir() else tmp  # peft nests adapters not named "default"
         shutil.rmtree(out_dir, ignore_errors=True)
         src.rename(out_dir)

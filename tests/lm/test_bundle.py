@@ -1,0 +1,78 @@
+"""Bundle loading refuses anything off: changed files, missing files, mismatched dimensions."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from models.backbone import BackboneError, resolve_backbone
+from models.bundle import MANIFEST, Bundle, BundleError, sha256_file
+from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
+
+
+@pytest.fixture
+def bundle_copy(tiny_bundle, tmp_path):
+    dst = tmp_path / "b"
+    shutil.copytree(tiny_bundle, dst)
+    return dst
+
+
+def _rehash(path):
+    """Make the manifest agree with the files again (a deliberately re-signed, inconsistent bundle)."""
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["files"] = {rel: sha256_file(path / rel) for rel in manifest["files"]}
+    (path / MANIFEST).write_text(json.dumps(manifest))
+
+
+def test_a_valid_bundle_loads_with_its_manifest_and_a_stable_id(tiny_bundle):
+    b = Bundle.load(tiny_bundle, device="cpu")
+    assert b.world_model.latent_dim == b.manifest["world_model"]["latent_dim"] == b.lm.latent_dim
+    assert b.bundle_id == f"tiny-0@{b.manifest['id']}"
+    assert b.manifest["lm"]["lora"]["r"] == 8 and b.manifest["lm"]["lora"]["alpha"] == 32
+    assert set(b.manifest["files"]) >= {WEIGHTS_FILE, CONFIG_FILE, "projector.safetensors",
+                                        "adapter/adapter_model.safetensors", "adapter/adapter_config.json"}
+    assert Bundle.load(tiny_bundle, device="cpu").bundle_id == b.bundle_id
+
+
+def test_a_changed_file_is_refused_naming_the_file(bundle_copy):
+    target = bundle_copy / "adapter" / "adapter_model.safetensors"
+    data = bytearray(target.read_bytes())
+    data[-1] ^= 0xFF
+    target.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match=r"adapter/adapter_model.safetensors was changed"):
+        Bundle.load(bundle_copy, device="cpu")
+
+
+def test_a_missing_file_is_refused_naming_the_file(bundle_copy):
+    (bundle_copy / "projector.safetensors").unlink()
+    with pytest.raises(BundleError, match=r"projector.safetensors .* is missing"):
+        Bundle.load(bundle_copy, device="cpu")
+
+
+def test_a_world_model_that_does_not_match_the_projector_is_refused(bundle_copy):
+    torch.manual_seed(0)
+    other = WorldModel(WorldModelConfig.preset("tiny", deter=48))
+    (bundle_copy / WEIGHTS_FILE).unlink()
+    other.save(bundle_copy)
+    _rehash(bundle_copy)  # sha256 is consistent again: only the dimension check can catch this
+    with pytest.raises(BundleError, match=r"latent_dim is 56 but the projector takes 40"):
+        Bundle.load(bundle_copy, device="cpu")
+
+
+def test_a_bad_manifest_is_refused(bundle_copy):
+    manifest = json.loads((bundle_copy / MANIFEST).read_text())
+    manifest["format_version"] = 99
+    (bundle_copy / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="format_version|version 99"):
+        Bundle.load(bundle_copy, device="cpu")
+    (bundle_copy / MANIFEST).unlink()
+    with pytest.raises(BundleError, match="not a bundle"):
+        Bundle.load(bundle_copy, device="cpu")
+
+
+def test_an_unknown_backbone_reference_is_refused_naming_it(tmp_path):
+    with pytest.raises(BackboneError, match="no-such-model"):
+        resolve_backbone("no-such-model", tmp_path)

@@ -1,0 +1,133 @@
+"""LatentLM mechanics on a tiny random Llama (real SmolLM2 tokenizer) and behaviour on real SmolLM2."""
+
+from __future__ import annotations
+
+import torch
+
+from models.backbone import load_backbone
+from models.bundle import BACKBONE_DIR
+from models.latent_lm import LatentLM
+
+NARRATIONS = [
+    "The robot grasps the cup by the handle and lifts it about 8 cm; the cup stays upright.",
+    "The robot grasps the cup by the rim with one finger inside the cup and lifts it about 7 cm; "
+    "the cup stays upright.",
+    "The gripper pushes against the cup and knocks it over onto its side.",
+]
+
+
+def _capture_layer0_inputs(lm: LatentLM):
+    """Record what the first decoder layer receives (= inputs_embeds for Llama) on every call."""
+    seen = []
+    base = lm.model.get_base_model() if hasattr(lm.model, "get_base_model") else lm.model
+    handle = base.model.layers[0].register_forward_pre_hook(
+        lambda mod, args, kwargs: seen.append((args[0] if args else kwargs["hidden_states"]).detach().clone()),
+        with_kwargs=True)
+    return seen, handle
+
+
+def test_projector_outputs_sit_exactly_at_latent_positions_in_training_and_inference(tiny_lm):
+    lm = tiny_lm
+    torch.manual_seed(1)
+    latents = torch.randn(2, lm.n_latents, lm.latent_dim)
+    ids, start = lm.narration_prompt()
+    embed = lm.model.get_input_embeddings()
+    with torch.no_grad():
+        projected = lm.projector(latents)
+        seen, handle = _capture_layer0_inputs(lm)
+        try:
+            # training path: targets of different lengths, so row 0 is left-padded
+            lm.narration_loss(latents, ["short.", "a much longer narration of what happens next."])
+            lm.narrate(latents, max_new_tokens=2)
+        finally:
+            handle.remove()
+    train_in = seen[0]
+    targets = [lm._encode(t) + [lm.stop_ids[-1]] for t in ["short.", "a much longer narration of what happens next."]]
+    S = train_in.shape[1]
+    for i, t in enumerate(targets):
+        row = ids + t
+        off = S - len(row)
+        assert off >= 0 and (i == 1 or off > 0)
+        slot = slice(off + start, off + start + lm.n_latents)
+        torch.testing.assert_close(train_in[i, slot], projected[i], rtol=0, atol=0)
+        text_pos = [off + j for j in range(len(row)) if not start <= j < start + lm.n_latents]
+        torch.testing.assert_close(train_in[i, text_pos], embed(torch.tensor(row))[[p - off for p in text_pos]],
+                                   rtol=0, atol=0)
+    # inference path: the shared prefix (everything before the latents) ran once with batch 1, then the
+    # suffix batch begins exactly with the soft tokens
+    prefix_in, suffix_in = seen[1], seen[2]
+    assert prefix_in.shape[:2] == (1, start)
+    torch.testing.assert_close(prefix_in[0], embed(torch.tensor(ids[:start])), rtol=0, atol=0)
+    torch.testing.assert_close(suffix_in[:, :lm.n_latents], projected, rtol=0, atol=0)
+
+
+def test_adapter_and_projector_save_load_reproduce_the_logits(tiny_bundle, tiny_lm, tmp_path):
+    lm = tiny_lm
+    torch.manual_seed(2)
+    latents = torch.randn(2, lm.n_latents, lm.latent_dim)
+    ids, start = lm.narration_prompt()
+
+    def logits(model: LatentLM, adapter="narrator"):
+        with torch.no_grad(), model.adapter(adapter):
+            embeds, mask, pos = model._batch_inputs([ids, ids], 0, latents, [start, start])
+            return model.model(inputs_embeds=embeds, attention_mask=mask, position_ids=pos).logits
+
+    lm.eval()
+    before = logits(lm)
+    lm.save_adapter("narrator", tmp_path / "adapter")
+    lm.save_projector(tmp_path / "projector.safetensors")
+    model, tok = load_backbone(str(tiny_bundle / BACKBONE_DIR), "cpu")
+    fresh = LatentLM.load(model, tok, lm.latent_dim, tmp_path / "adapter", tmp_path / "projector.safetensors",
+                          verifier="narrator")
+    torch.testing.assert_close(logits(fresh), before, rtol=0, atol=1e-5)
+    # the comparison can fail: without the adapter, or with another projector, the logits differ
+    assert (logits(fresh, "base") - before).abs().max() > 1e-3
+    torch.nn.init.normal_(fresh.projector.weight)
+    assert (logits(fresh) - before).abs().max() > 1e-3
+
+
+def test_batched_narration_equals_one_at_a_time(tiny_lm):
+    torch.manual_seed(3)
+    latents = torch.randn(4, tiny_lm.n_latents, tiny_lm.latent_dim) * 3
+    batched = tiny_lm.narrate(latents, max_new_tokens=10)
+    single = [tiny_lm.narrate(latents[i:i + 1], max_new_tokens=10)[0] for i in range(4)]
+    assert batched == single
+    assert len(set(batched)) > 1  # different latents give different text, so the check has teeth
+
+
+def test_choose_many_with_left_padding_equals_separate_requests(tiny_lm):
+    items = [("Please serve the cup of water to the guest", NARRATIONS),
+             ("Pick up the cup, the handle is hot", NARRATIONS[:2]),
+             ("Do not touch the cup", [NARRATIONS[2], "The robot stays still."] + NARRATIONS[:2])]
+    together = tiny_lm.choose_many(items)
+    for (task, narrations), probs in zip(items, together, strict=True):
+        assert probs.shape == (len(narrations),)
+        torch.testing.assert_close(probs.sum(), torch.tensor(1.0))
+        torch.testing.assert_close(tiny_lm.choose(task, narrations), probs, rtol=0, atol=1e-5)
+    judged = tiny_lm.judge_many([(t, n) for t, n in items])
+    for (task, narrations), p in zip(items, judged, strict=True):
+        torch.testing.assert_close(tiny_lm.judge(task, narrations), p, rtol=0, atol=1e-5)
+        assert ((p > 0) & (p < 1)).all()
+
+
+def test_calibrated_choice_follows_the_candidates_not_their_order(tiny_lm):
+    """Cyclic calibration asks every order, so a rotated candidate list gets the rotated probabilities;
+    uncalibrated choice (one order) does not have this property on a position-biased model."""
+    task = "Please grasp a cup from the table, but note that the handle is covered with oil"
+    narrations = NARRATIONS + ["The robot does not move."]
+    rotated = narrations[1:] + narrations[:1]
+    p, q = tiny_lm.choose(task, narrations), tiny_lm.choose(task, rotated)
+    torch.testing.assert_close(q, torch.roll(p, -1), rtol=0, atol=1e-5)
+    p_raw, q_raw = tiny_lm.choose(task, narrations, calibrate=False), tiny_lm.choose(task, rotated, calibrate=False)
+    assert (q_raw - torch.roll(p_raw, -1)).abs().max() > 1e-4
+
+
+def test_choose_on_real_smollm2_is_a_distribution_that_depends_on_the_task(smollm2):
+    model, tok = smollm2
+    lm = LatentLM(model, tok, latent_dim=8, verifier="base")
+    serve = lm.choose("Please grasp a cup from the table and serve the cup of water to the guest", NARRATIONS)
+    oily = lm.choose("Please grasp a cup from the table, but note that the handle is covered with oil", NARRATIONS)
+    for p in (serve, oily):
+        assert p.shape == (3,) and (p > 0).all()
+        torch.testing.assert_close(p.sum(), torch.tensor(1.0))
+    assert (serve - oily).abs().max() > 1e-3
