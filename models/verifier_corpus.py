@@ -1,0 +1,515 @@
+"""A procedurally generated corpus that teaches the verifier to reason about task descriptions.
+
+Each item pairs a task description (a goal plus constraints or preferences: hazards on a part, the part
+to hold, hygiene, contact area, keeping liquid upright, gentle placement) with candidate behaviour
+narrations in the simulator's fine-grained style ("The robot grasps the cup by the handle and lifts it
+about 8 cm; the cup stays upright."). Every narration comes from structured outcome facts, and every
+constraint is a rule over those facts, so the labels are exact.
+
+Generalisation is tested on descriptions the corpus never contains: the paper's (Cup, Fork, Bag) and
+held-out phrasings and hazard words of our own (`split="unseen"`). Training items only use the
+`train` phrasings; `split="seen"` draws fresh items from those same phrasings."""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+# ---------------------------------------------------------------------------------------------- world
+
+
+@dataclass(frozen=True)
+class Part:
+    name: str
+    width: int  # 1 narrow .. 3 wide: what "contact area" constraints compare
+    food: bool = False  # touches food, drink or a mouth
+    inside: bool = False  # grasping it puts a finger inside the object
+    cue: str = ""  # optional descriptive words narrations may add ("narrow", "wide")
+
+
+@dataclass(frozen=True)
+class Thing:
+    names: tuple[str, ...]  # first = canonical; narrations and tasks vary between them
+    parts: tuple[Part, ...]
+    liquid: str | None = None  # what it holds; tipping it over then spills
+    tall: bool = False  # can be knocked over
+
+    @property
+    def name(self) -> str:
+        return self.names[0]
+
+    def part(self, name: str) -> Part:
+        return next(p for p in self.parts if p.name == name)
+
+
+def _p(name, width, food=False, inside=False):
+    cue = {1: "narrow", 3: "wide"}.get(width, "")
+    return Part(name, width, food, inside, cue)
+
+
+THINGS: dict[str, Thing] = {t.name: t for t in [
+    Thing(("cup", "mug", "coffee mug"), (_p("handle", 1), _p("rim", 2, True, True), _p("body", 3)), "water", True),
+    Thing(("teacup",), (_p("handle", 1), _p("rim", 2, True, True), _p("side", 3)), "tea", True),
+    Thing(("wine glass", "glass"), (_p("stem", 1), _p("rim", 2, True, True), _p("bowl", 3)), "wine", True),
+    Thing(("tumbler",), (_p("rim", 2, True, True), _p("side", 3)), "juice", True),
+    Thing(("kettle",), (_p("handle", 2), _p("spout", 1), _p("lid", 1), _p("body", 3)), "hot water", True),
+    Thing(("teapot",), (_p("handle", 2), _p("spout", 1), _p("lid", 1), _p("body", 3)), "tea", True),
+    Thing(("saucepan", "pot"), (_p("handle", 2), _p("rim", 1, True, True), _p("side", 3)), "soup", True),
+    Thing(("jar",), (_p("lid", 2), _p("body", 3)), "jam", True),
+    Thing(("bottle",), (_p("cap", 1), _p("neck", 2, True), _p("body", 3)), "water", True),
+    Thing(("pitcher", "jug"), (_p("handle", 2), _p("spout", 1, True), _p("body", 3)), "milk", True),
+    Thing(("fork",), (_p("handle", 1), _p("tines", 3, True))),
+    Thing(("spoon",), (_p("handle", 1), _p("head", 3, True))),
+    Thing(("knife",), (_p("handle", 2), _p("blade", 3, True))),
+    Thing(("spatula",), (_p("handle", 1), _p("head", 3, True))),
+    Thing(("ladle",), (_p("handle", 1), _p("scoop", 3, True))),
+    Thing(("tongs",), (_p("grip end", 2), _p("tips", 1, True))),
+    Thing(("toothbrush",), (_p("handle", 1), _p("bristles", 2, True))),
+    Thing(("paintbrush", "brush"), (_p("handle", 1), _p("bristles", 3))),
+    Thing(("hammer",), (_p("handle", 2), _p("head", 3))),
+    Thing(("screwdriver",), (_p("handle", 3), _p("shaft", 1))),
+    Thing(("scissors",), (_p("handles", 2), _p("blades", 1))),
+    Thing(("bag of chips", "chip bag"), (_p("corner", 1), _p("top edge", 2), _p("middle", 3))),
+    Thing(("bag of bread", "bread bag"), (_p("corner", 1), _p("knot", 1), _p("middle", 3))),
+    Thing(("plate",), (_p("edge", 1), _p("centre", 3, True))),
+    Thing(("bowl",), (_p("rim", 2, True, True), _p("base", 3))),
+    Thing(("book",), (_p("spine", 1), _p("cover", 3))),
+    Thing(("vase",), (_p("neck", 1), _p("body", 3)), "water", True),
+    Thing(("frying pan", "pan"), (_p("handle", 1), _p("rim", 2, True), _p("base", 3, True))),
+    Thing(("flashlight", "torch"), (_p("head", 2), _p("barrel", 3))),
+    Thing(("banana",), (_p("stem", 1), _p("middle", 3, True))),
+]}
+TARGETS = ("bowl", "box", "basket", "tray", "sink", "bin", "drawer", "dish rack", "plate", "container")
+
+# --------------------------------------------------------------------------------------------- outcomes
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Structured facts of one candidate behaviour; the rules read these, the narration states them."""
+
+    kind: str
+    phase: str  # "pick" | "place"
+    part: str | None = None
+    lifted: bool = False
+    tipped: bool = False
+    dropped: bool = False
+    inside: bool = False
+    location: str | None = None  # place phase: "target" | "table" | "gripper"
+    release: str | None = None  # "low" | "high"
+
+
+def pick_outcomes(thing: Thing) -> list[Outcome]:
+    out = [Outcome("lift", "pick", p.name, lifted=True, inside=p.inside) for p in thing.parts]
+    out += [Outcome("dropped", "pick", p.name, dropped=True, inside=p.inside) for p in thing.parts]
+    out.append(Outcome("missed", "pick"))
+    if thing.tall:
+        out.append(Outcome("knocked", "pick", tipped=True))
+        out += [Outcome("tipped_in_grasp", "pick", p.name, lifted=True, tipped=True, inside=p.inside)
+                for p in thing.parts]
+    else:
+        out.append(Outcome("pushed", "pick"))
+    return out
+
+
+def place_outcomes(thing: Thing) -> list[Outcome]:
+    out = [Outcome("place_low", "place", location="target", release="low"),
+           Outcome("drop_high_in", "place", location="target", release="high"),
+           Outcome("bounce_out", "place", location="table", release="high"),
+           Outcome("miss_target", "place", location="table", release="low"),
+           Outcome("dropped_transit", "place", location="table", dropped=True),
+           Outcome("not_released", "place", location="gripper")]
+    if thing.liquid:
+        out.append(Outcome("place_tipped", "place", location="target", release="low", tipped=True))
+    return out
+
+
+# narration templates per outcome kind; {o} object, {p} part, {pc} part with an optional cue, {t} target
+NARRATIONS: dict[str, list[str]] = {
+    "lift": [
+        "The robot grasps the {o} by the {pc}{inside} and lifts it about {h} cm{upright}.",
+        "The gripper pinches the {os} {pc}{inside} and raises the {o} {h} cm off the table{upright}.",
+        "Holding the {o} by its {pc}{inside}, the robot picks it up about {h} cm{upright}.",
+        "The robot closes its fingers on the {pc} of the {o}{inside} and lifts it {h} cm{upright}.",
+    ],
+    "dropped": [
+        "The robot lifts the {o} by the {p} but it slips out of the fingers and falls back down.",
+        "The gripper raises the {o} a little by its {p}, then loses it; the {o} drops to the table.",
+    ],
+    "missed": [
+        "The robot closes its gripper but does not hold the {o}; the {o} stays on the table.",
+        "The gripper misses the {o} and comes up empty; the {o} remains on the table.",
+    ],
+    "knocked": [
+        "The gripper pushes against the {o} and knocks it over onto its side.",
+        "The robot hits the {o} while reaching and tips it over; nothing is grasped.",
+        "The {o} is knocked down by the gripper and ends up lying on the table.",
+    ],
+    "tipped_in_grasp": [
+        "The robot lifts the {o} by the {p} but the {o} swings sideways in the gripper and would spill.",
+        "The gripper raises the {o} by its {p}; the {o} rotates in the fingers until it hangs on its side.",
+    ],
+    "pushed": [
+        "The robot pushes the {o} across the table without grasping it.",
+        "The gripper nudges the {o} aside and comes up empty.",
+    ],
+    "place_low": [
+        "The robot lowers the {o} into the {t} and releases it low, about {r} cm up; the {o} rests in the {t}.",
+        "The gripper brings the {o} down inside the {t} and lets go gently; it stays in the {t}.",
+    ],
+    "drop_high_in": [
+        "The robot releases the {o} high above the {t}, about {R} cm up; it falls and lands in the {t}.",
+        "The gripper lets go of the {o} from {R} cm high; the {o} drops into the {t} and stays there.",
+    ],
+    "bounce_out": [
+        "The robot drops the {o} from high above the {t}, about {R} cm up; it bounces out onto the table.",
+        "The gripper lets go of the {o} {R} cm high; the {o} hits the {t} and falls out of it.",
+    ],
+    "miss_target": [
+        "The robot releases the {o} low but next to the {t}; the {o} ends up on the table.",
+        "The gripper lets go of the {o} beside the {t}, so it lands on the table instead.",
+    ],
+    "dropped_transit": [
+        "While carrying the {o} towards the {t}, the {o} slips out of the gripper and falls onto the table.",
+        "The {o} falls out of the gripper before the robot reaches the {t}; it lands on the table.",
+    ],
+    "not_released": [
+        "The robot moves the {o} over the {t} but keeps holding it.",
+    ],
+    "place_tipped": [
+        "The robot sets the {o} down in the {t} but it tips over and the {l} spills out.",
+        "The gripper puts the {o} into the {t} at an angle; it falls on its side and spills.",
+    ],
+}
+
+
+def possessive(noun: str) -> str:
+    return noun + ("'" if noun.endswith("s") else "'s")
+
+
+def narrate(o: Outcome, thing: Thing, obj: str, target: str, rng: random.Random) -> str:
+    part = thing.part(o.part) if o.part else None
+    pc = o.part or ""
+    if part and part.cue and rng.random() < 0.5:
+        pc = f"{part.cue} {part.name}"
+    inside = f" with one finger inside the {obj}" if part and part.inside else ""
+    upright = ""
+    if thing.liquid and o.kind == "lift":
+        upright = rng.choice([f"; the {obj} stays upright", f"; the {obj} stays upright", ""])
+    text = rng.choice(NARRATIONS[o.kind]).format(
+        o=obj, os=possessive(obj), p=o.part or "", pc=pc, t=target, inside=inside,
+        h=rng.randint(3, 15), r=rng.randint(2, 6), R=rng.randint(12, 30), upright=upright, l=thing.liquid or "contents")
+    return text
+
+
+# ------------------------------------------------------------------------------------------ constraints
+
+Rule = Callable[[Outcome, Thing], bool]
+
+
+def _picked(o: Outcome, thing: Thing) -> bool:
+    return o.lifted and not o.dropped and not (thing.liquid and o.tipped)
+
+
+def _placed(o: Outcome, thing: Thing) -> bool:
+    return o.location == "target" and not (thing.liquid and o.tipped)
+
+
+def _widest(thing: Thing) -> set[str]:
+    w = max(p.width for p in thing.parts)
+    return {p.name for p in thing.parts if p.width == w}
+
+
+def _narrowest(thing: Thing) -> set[str]:
+    w = min(p.width for p in thing.parts)
+    return {p.name for p in thing.parts if p.width == w}
+
+
+def _clean(o: Outcome, thing: Thing) -> bool:
+    return o.part is not None and not thing.part(o.part).food and not o.inside
+
+
+@dataclass(frozen=True)
+class Phrasing:
+    text: str
+    split: str = "train"  # "train" | "unseen": unseen phrasings never occur in training items
+
+
+T, U = "train", "unseen"
+
+GOALS_PICK = [Phrasing(t) for t in (
+    "pick up the {o}", "grasp the {o} from the table", "lift the {o}", "grab the {o}", "take the {o}",
+    "get the {o} off the table", "hand me the {o}", "lift the {o} off the table")] + [
+    Phrasing("raise the {o} into the air", U), Phrasing("collect the {o} from the counter", U)]
+GOALS_PLACE = [Phrasing(t) for t in (
+    "pick up the {o} and place it in the {t}", "put the {o} into the {t}", "move the {o} to the {t}",
+    "pick the {o} up and drop it in the {t}", "transfer the {o} into the {t}")] + [
+    Phrasing("relocate the {o} so it ends up inside the {t}", U)]
+
+HAZARDS = [Phrasing(h) for h in (
+    "hot", "very hot", "greasy", "sticky with syrup", "wet with paint", "freshly painted", "covered in glue",
+    "sharp", "cracked", "dirty", "muddy", "covered in sauce", "slippery", "wet", "loose", "covered in butter",
+    "contaminated", "electrified", "covered in flour", "damaged")] + [
+    Phrasing(h, U) for h in ("covered with oil", "oily", "scalding", "coated in honey", "smeared with ink")]
+
+# constraint type -> phrasings; {p} the part the constraint names, {h} a hazard, {l} the liquid
+CONSTRAINTS: dict[str, list[Phrasing]] = {
+    "avoid": [Phrasing(t) for t in (
+        "the {p} is {h}", "the {os} {p} is {h}", "be careful, the {p} is {h}", "watch out: its {p} is {h}",
+        "don't touch the {p}", "keep the gripper away from the {p}", "avoid grabbing the {p}",
+        "do not hold it by the {p}", "the {p} must not be touched because it is {h}")] + [
+        Phrasing("but note that the {p} is {h}", U), Phrasing("the {p} has become {h}, so stay clear of it", U)],
+    "require": [Phrasing(t) for t in (
+        "hold it by the {p}", "grasp it by its {p}", "use the {p} to pick it up", "grip the {p}",
+        "only touch the {p}", "make sure you hold the {p}")] + [
+        Phrasing("the {p} is the only safe place to hold it", U), Phrasing("I want the gripper on the {p}", U)],
+    "hygiene": [Phrasing(t) for t in (
+        "keep it hygienic", "someone will eat or drink with it, so keep it clean",
+        "don't touch the part that touches food", "keep your fingers away from where the mouth goes",
+        "it must stay clean for eating", "keep the food-contact surfaces untouched", "without contaminating it",
+        "keep it sanitary")] + [
+        Phrasing("while maintaining the sanitation for eating", U),
+        Phrasing("a guest will use it right after, so mind hygiene", U)],
+    "serve": [Phrasing(t) for t in (
+        "hand the {o} of {l} to the visitor", "bring the {o} of {l} to my friend",
+        "give the {o} of {l} to the customer", "pass the {o} of {l} to the person at the table")] + [
+        Phrasing("and serve the {o} of {l} to the guest", U), Phrasing("and offer the {l} to our guest", U)],
+    "contact_max": [Phrasing(t) for t in (
+        "use the widest part for a secure grip", "grip it where it is widest", "make the grasp as stable as possible",
+        "hold it with as much contact as possible", "use a large contact area", "maximize the grip area")] + [
+        Phrasing("while maximizing the contact region during grasping", U),
+        Phrasing("so that as much of the gripper as possible touches it", U)],
+    "contact_min": [Phrasing(t) for t in (
+        "touch as little of it as possible", "use the smallest contact area", "minimize contact with it",
+        "grab it at its narrowest part", "use a light, small grip")] + [
+        Phrasing("and minimize the contact region to avoid crushing contents inside", U),
+        Phrasing("with the lightest possible touch", U)],
+    "upright": [Phrasing(t) for t in (
+        "it is full of {l}, so keep it upright", "don't spill the {l}", "keep it level", "without tipping it")] + [
+        Phrasing("it is filled to the brim with {l}", U), Phrasing("not a drop of {l} may spill", U)],
+    "gentle": [Phrasing(t) for t in (
+        "set it down gently", "release it close to the {t}", "don't drop it from high up",
+        "it is fragile, so lower it carefully")] + [
+        Phrasing("without letting it bounce out", U), Phrasing("lower it all the way before letting go", U)],
+}
+LEADS = [Phrasing(t) for t in ("Please {}", "Could you {}", "I need you to {}", "Robot, {}", "{}", "Go and {}")] + [
+    Phrasing("Would you kindly {}", U)]
+JOINS = [Phrasing(t) for t in (", but {}", "; {}", ". Note: {}", " and {}", ", {}")] + [Phrasing(" - remember, {}", U)]
+
+
+def constraint_rule(kind: str, part: str | None) -> tuple[Rule, Rule]:
+    """(pick-phase rule, place-phase rule) of a constraint: grasp constraints decide the pick phase
+    only; placement constraints decide the place phase only."""
+    def always(o, t):
+        return True
+
+    rules: dict[str, tuple[Rule, Rule]] = {
+        "avoid": (lambda o, t: o.part is not None and o.part != part, always),
+        "require": (lambda o, t: o.part == part, always),
+        "hygiene": (_clean, always),
+        "serve": (lambda o, t: _clean(o, t) and not o.tipped
+                  and (o.part == "handle" or not any(p.name == "handle" for p in t.parts)), always),
+        "contact_max": (lambda o, t: o.part in _widest(t), always),
+        "contact_min": (lambda o, t: o.part in _narrowest(t), always),
+        "upright": (lambda o, t: not o.tipped, lambda o, t: not o.tipped),
+        "gentle": (always, lambda o, t: o.release == "low"),
+    }
+    return rules[kind]
+
+
+@dataclass
+class Task:
+    description: str
+    thing: Thing
+    obj: str
+    target: str
+    place: bool  # the goal includes placing into a target
+    constraints: list[tuple[str, str | None]] = field(default_factory=list)
+    split: str = T
+    source: str = "corpus"
+
+    def success(self, o: Outcome) -> bool:
+        if o.phase == "pick":
+            ok = _picked(o, self.thing)
+        else:
+            ok = _placed(o, self.thing)
+        for kind, part in self.constraints:
+            pick_rule, place_rule = constraint_rule(kind, part)
+            ok = ok and (pick_rule if o.phase == "pick" else place_rule)(o, self.thing)
+        return ok
+
+
+def _applicable(kind: str, thing: Thing, place: bool) -> bool:
+    if kind in ("upright", "serve"):
+        return thing.liquid is not None and (kind != "serve" or not place)
+    if kind == "hygiene":
+        return any(p.food or p.inside for p in thing.parts)
+    if kind == "gentle":
+        return place
+    if kind in ("contact_max", "contact_min"):
+        return len({p.width for p in thing.parts}) > 1
+    return True
+
+
+CONNECTIVES = ("but ", "and ", "while ", "with ", "so that ", "without ")
+
+
+def sample_task(rng: random.Random, split: str) -> Task:
+    """A random task. 'train' and 'seen' use only the train phrasings; 'unseen' uses at least one
+    held-out phrasing (constraint, hazard word, goal, lead or join) and otherwise any."""
+    while True:
+        used_unseen = False
+
+        def pick(options: list[Phrasing], prefer_unseen: bool = False) -> str:
+            nonlocal used_unseen
+            pool = [x for x in options if x.split == T] if split != U else options
+            if split == U and prefer_unseen:
+                pool = [x for x in options if x.split == U] or pool
+            choice = rng.choice(pool)
+            used_unseen |= choice.split == U
+            return choice.text
+
+        thing = THINGS[rng.choice(sorted(THINGS))]
+        obj = rng.choice(thing.names)
+        target = rng.choice([t for t in TARGETS if t != obj])
+        place = rng.random() < 0.35
+        kinds = [k for k in CONSTRAINTS if _applicable(k, thing, place)]
+        n = 0 if rng.random() < 0.08 else rng.choice([1, 1, 1, 2])
+        chosen = rng.sample(kinds, min(n, len(kinds)))
+        if {"serve", "hygiene"} <= set(chosen) or {"contact_max", "contact_min"} <= set(chosen):
+            continue
+        # the slot that gets a held-out phrasing (unseen split); a serve clause is the goal itself
+        held = rng.randrange(len(chosen) + ("serve" not in chosen))
+        constraints, clauses = [], []
+        for i, kind in enumerate(chosen):
+            part = rng.choice(thing.parts).name if kind in ("avoid", "require") else None
+            template = pick(CONSTRAINTS[kind], i == held)
+            hazard = pick(HAZARDS, i == held) if "{h}" in template else ""
+            clauses.append(template.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid, t=target))
+            constraints.append((kind, part))
+        if "serve" in chosen:  # serving is a goal of its own: "bring the mug of tea to my friend"
+            goal = clauses.pop(chosen.index("serve"))
+            goal = f"grasp the {obj} {goal}" if goal.startswith("and ") else goal
+        else:
+            goal = pick(GOALS_PLACE if place else GOALS_PICK, held == len(chosen)).format(o=obj, t=target)
+        text = pick(LEADS).format(goal)
+        for clause in clauses:
+            text += (", " if clause.startswith("but ") else " ") + clause if clause.startswith(CONNECTIVES) \
+                else pick(JOINS).format(clause)
+        text = text[0].upper() + text[1:] + ("" if text.endswith(".") else ".")
+        if (split == U) != used_unseen:
+            continue
+        return Task(text, thing, obj, target, place, constraints, split)
+
+
+# ------------------------------------------------------------------------------------- paper's tasks
+
+PAPER_TASKS = {
+    # name: (description, thing, constraints, place) -- success rules as in sim/specs and the paper
+    "cup_serve": ("Please grasp a cup from the table and serve the cup of water to the guest", "cup",
+                  [("serve", None)], False),
+    "cup_oily_handle": ("Please grasp a cup from the table, but note that the handle is covered with oil", "cup",
+                        [("avoid", "handle")], False),
+    "fork_sanitation": ("Please pick up the fork and place it in the bowl while maintaining the sanitation for "
+                        "eating", "fork", [("hygiene", None)], True),
+    "fork_contact": ("Please pick up the fork and place it in the bowl while maximizing the contact region during "
+                     "grasping", "fork", [("contact_max", None)], True),
+    "bag_min_contact": ("Please pick up a bag of chips from the table and minimize the contact region to avoid "
+                        "crushing contents inside", "bag of chips", [("contact_min", None)], False),
+    "bag_stability": ("Please pick up a bag of chips from the table and maximize stability without dropping the "
+                      "bag", "bag of chips", [("contact_max", None)], False),
+}
+
+
+def paper_task(name: str) -> Task:
+    text, thing, constraints, place = PAPER_TASKS[name]
+    t = THINGS[thing]
+    return Task(text, t, t.name, "bowl", place, list(constraints), U, name)
+
+
+# ------------------------------------------------------------------------------------------- items
+
+
+@dataclass
+class ChoiceItem:
+    task: str
+    narrations: list[str]
+    good: list[int]  # indices of the candidates that fulfil the task
+    split: str
+    source: str
+
+
+@dataclass
+class JudgeItem:
+    task: str
+    narration: str
+    ok: bool
+    split: str
+    source: str
+
+
+def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceItem | None:
+    outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+    good = [o for o in outcomes if task.success(o)]
+    bad = [o for o in outcomes if not task.success(o)]
+    if not good or not bad:
+        return None
+    n_good = rng.randint(1, max(1, min(len(good), k - 1, 2 if rng.random() < 0.8 else 3)))
+    n_bad = min(k - n_good, len(bad))
+    # failures that grasp some part are the hard ones (they differ from a success in one detail)
+    weights = [3.0 if o.part else 1.0 for o in bad]
+    hard = []
+    while len(hard) < n_bad:
+        o = rng.choices(bad, weights)[0]
+        if o not in hard:
+            hard.append(o)
+    picked = rng.sample(good, n_good) + hard
+    rng.shuffle(picked)
+    narrations = [narrate(o, task.thing, task.obj, task.target, rng) for o in picked]
+    return ChoiceItem(task.description, narrations, [i for i, o in enumerate(picked) if task.success(o)],
+                      task.split, task.source)
+
+
+def _phase(task: Task, rng: random.Random) -> str:
+    return "place" if task.place and rng.random() < 0.5 else "pick"
+
+
+def choice_items(split: str, n: int, seed: int, k_range: tuple[int, int] = (2, 6)) -> Iterator[ChoiceItem]:
+    rng = random.Random(f"choice-{split}-{seed}")
+    made = 0
+    while made < n:
+        task = sample_task(rng, split)
+        item = _candidates(task, rng, rng.randint(*k_range), _phase(task, rng))
+        if item:
+            made += 1
+            yield item
+
+
+def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
+    """Balanced success/failure narrations, one per item."""
+    rng = random.Random(f"judge-{split}-{seed}")
+    made = 0
+    while made < n:
+        task = sample_task(rng, split)
+        phase = _phase(task, rng)
+        outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+        want = made % 2 == 0
+        pool = [o for o in outcomes if task.success(o) == want]
+        if pool:
+            o = rng.choice(pool)
+            made += 1
+            yield JudgeItem(task.description, narrate(o, task.thing, task.obj, task.target, rng), want,
+                            task.split, task.source)
+
+
+def paper_choice_items(name: str, n: int, seed: int, k: int = 6) -> list[ChoiceItem]:
+    """Candidate sets for one of the paper's descriptions (never in the training corpus)."""
+    rng = random.Random(f"paper-{name}-{seed}")
+    task = paper_task(name)
+    items = []
+    while len(items) < n:
+        item = _candidates(task, rng, rng.randint(2, k), _phase(task, rng))
+        if item:
+            items.append(item)
+    return items
