@@ -1,0 +1,347 @@
+"""The thin robot client: the same methods over HTTP and zenoh, timeouts, retries on 429/503 that
+honour Retry-After, and failover between replicas (a list of URLs, or the servers that zenoh's
+liveliness tokens announce)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import httpx
+import numpy as np
+
+from . import codec
+
+RETRYABLE = (429, 503)
+
+
+class ServerError(Exception):
+    """The server answered with a problem document (RFC 7807)."""
+
+    def __init__(self, status: int, problem: dict, retry_after: float | None = None, server: str = ""):
+        self.status, self.problem, self.retry_after, self.server = status, problem, retry_after, server
+        detail = problem.get("detail") or problem.get("title") or ""
+        super().__init__(f"{status} from {server}: {detail}")
+
+    @property
+    def errors(self) -> list[dict]:
+        return self.problem.get("errors", [])
+
+
+class TransportError(Exception):
+    """No answer: connection refused or reset, timeout, or no zenoh server replied."""
+
+
+def _retry_after(value: str | None) -> float | None:
+    try:
+        return max(0.0, float(value)) if value is not None else None
+    except ValueError:
+        return None
+
+
+def _problem_from_bytes(data: bytes) -> dict:
+    try:
+        doc = json.loads(data)
+        return doc if isinstance(doc, dict) else {"detail": str(doc)}
+    except (ValueError, UnicodeDecodeError):
+        return {"detail": data[:200].decode("utf-8", "replace")}
+
+
+class _HttpTarget:
+    def __init__(self, base_url: str, api_key: str | None, timeout_s: float, encoding: str):
+        self.name = base_url.rstrip("/")
+        self.media = codec.MSGPACK if encoding == "msgpack" else codec.JSON
+        headers = {"Accept": self.media}
+        if api_key:
+            headers["Authorization"] = f"Bearer {api_key}"
+        self._http = httpx.Client(base_url=self.name, timeout=timeout_s, headers=headers)
+
+    def call(self, endpoint: str, body: dict | None, timeout_s: float) -> dict:
+        try:
+            if body is None:
+                r = self._http.get(f"/{endpoint}", timeout=timeout_s)
+            else:
+                r = self._http.post(f"/{endpoint}", content=codec.encode(body, self.media),
+                                    headers={"Content-Type": self.media}, timeout=timeout_s)
+        except httpx.TransportError as e:  # connect, read, write, pool errors and timeouts
+            raise TransportError(f"{self.name}: {type(e).__name__}: {e}") from e
+        if r.status_code >= 400:
+            raise ServerError(r.status_code, _problem_from_bytes(r.content), _retry_after(r.headers.get("retry-after")),
+                              self.name)
+        return codec.decode(r.content, r.headers.get("content-type"))
+
+    def close(self) -> None:
+        self._http.close()
+
+
+class _ZenohTarget:
+    def __init__(self, session, prefix: str, scope: str, api_key: str | None):
+        self.session, self.prefix, self.scope = session, prefix, scope
+        self.name = f"zenoh:{prefix}/{scope}"
+        self.attachment = f"Bearer {api_key}".encode() if api_key else None
+
+    def call(self, endpoint: str, body: dict | None, timeout_s: float) -> dict:
+        import zenoh
+
+        key = f"{self.prefix}/{self.scope}/{endpoint}"
+        kwargs: dict[str, Any] = {"timeout": timeout_s, "attachment": self.attachment}
+        if body is not None:
+            kwargs.update(payload=codec.encode_msgpack(body), encoding=zenoh.Encoding(codec.MSGPACK))
+        try:
+            replies = self.session.get(key, **kwargs)
+            for reply in replies:
+                if reply.ok is not None:
+                    sample = reply.ok
+                    return codec.decode(sample.payload.to_bytes(), str(sample.encoding))
+                problem = _problem_from_bytes(reply.err.payload.to_bytes())
+                status = int(problem.get("status", 500))
+                raise ServerError(status, problem, 1.0 if status in RETRYABLE else None, self.name)
+        except zenoh.ZError as e:
+            raise TransportError(f"{key}: {e}") from e
+        raise TransportError(f"{key}: no reply within {timeout_s:g} s (no live server?)")
+
+    def close(self) -> None:
+        pass
+
+
+def _as_observation(observation: dict) -> dict:
+    images = {cam: np.asarray(img, dtype=np.uint8) for cam, img in observation["images"].items()}
+    return {"images": images, "proprio": np.asarray(observation["proprio"], dtype=np.float32)}
+
+
+def _drop_none(d: dict) -> dict:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+class Client:
+    """Client("http://robot-server:8000") or Client(["http://a:8000", "http://b:8000"]) for HTTP;
+    Client.zenoh(connect=["tcp/host:7447"]) for zenoh. Every method answers the service's response
+    document as a dict (arrays as numpy with msgpack, lists with JSON) or raises ServerError /
+    TransportError once the retries are spent."""
+
+    def __init__(self, servers: str | Sequence[str] = "http://127.0.0.1:8000", *, api_key: str | None = None,
+                 timeout_s: float = 30.0, retries: int = 3, encoding: str = "msgpack", backoff_s: float = 0.1,
+                 max_wait_s: float = 5.0):
+        if encoding not in ("msgpack", "json"):
+            raise ValueError("encoding must be 'msgpack' or 'json'")
+        urls = [servers] if isinstance(servers, str) else list(servers)
+        if not urls:
+            raise ValueError("servers: give at least one URL")
+        self._setup("http", api_key, timeout_s, retries, backoff_s, max_wait_s)
+        self._targets = [_HttpTarget(u, api_key, timeout_s, encoding) for u in urls]
+
+    def _setup(self, transport: str, api_key: str | None, timeout_s: float, retries: int, backoff_s: float,
+               max_wait_s: float, prefix: str = "forewarn", server_id: str | None = None, session=None) -> None:
+        self.transport, self.api_key = transport, api_key
+        self.timeout_s, self.retries, self.backoff_s, self.max_wait_s = timeout_s, retries, backoff_s, max_wait_s
+        self._targets: list = []
+        self._preferred = 0
+        self._session, self._own_session = session, False
+        self._live: set[str] = set()
+        self._live_lock = threading.Lock()
+        self._declared: list = []
+        self._prefix, self._server_id = prefix.strip("/"), server_id
+
+    @classmethod
+    def zenoh(cls, connect: Sequence[str] = (), *, listen: Sequence[str] = (), mode: str = "peer",
+              prefix: str = "forewarn", server_id: str | None = None, multicast_scouting: bool | None = None,
+              session=None, api_key: str | None = None, timeout_s: float = 30.0, retries: int = 3,
+              backoff_s: float = 0.1, max_wait_s: float = 5.0) -> Client:
+        """A zenoh client. With server_id=None it follows the liveliness tokens P/servers/*, sends to
+        one live server and fails over to the next; with no live token known it asks P/any/...
+        Multicast scouting defaults to on only when no endpoint to connect to is given."""
+        import zenoh
+
+        self = cls.__new__(cls)
+        self._setup("zenoh", api_key, timeout_s, retries, backoff_s, max_wait_s, prefix, server_id, session)
+        self._own_session = session is None
+        if session is None:
+            cfg = zenoh.Config()
+            cfg.insert_json5("mode", json.dumps(mode))
+            scouting = (not connect) if multicast_scouting is None else multicast_scouting
+            cfg.insert_json5("scouting/multicast/enabled", json.dumps(scouting))
+            if connect:
+                cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+            if listen:
+                cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+            self._session = zenoh.open(cfg)
+        if server_id is None:
+            self._declared.append(self._session.liveliness().declare_subscriber(
+                f"{self._prefix}/servers/*", self._on_liveliness, history=True))
+        return self
+
+    # ------------------------------------------------------------ replicas
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        server = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._live_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(server)
+            else:
+                self._live.discard(server)
+
+    def live_servers(self) -> list[str]:
+        """Server ids announced by liveliness tokens (zenoh), or the configured URLs (HTTP)."""
+        if self.transport == "http":
+            return [t.name for t in self._targets]
+        with self._live_lock:
+            return sorted(self._live)
+
+    def wait_for_servers(self, count: int = 1, timeout_s: float = 10.0) -> list[str]:
+        """Block until at least `count` servers are live (zenoh) or the timeout passes."""
+        end = time.monotonic() + timeout_s
+        while len(self.live_servers()) < count and time.monotonic() < end:
+            time.sleep(0.02)
+        return self.live_servers()
+
+    def _candidates(self) -> list:
+        if self.transport == "http":
+            return self._targets[self._preferred:] + self._targets[:self._preferred]
+        if self._server_id is not None:
+            return [_ZenohTarget(self._session, self._prefix, self._server_id, self.api_key)]
+        live = self.live_servers()
+        if not live:
+            return [_ZenohTarget(self._session, self._prefix, "any", self.api_key)]
+        start = self._preferred % len(live)
+        return [_ZenohTarget(self._session, self._prefix, s, self.api_key) for s in live[start:] + live[:start]]
+
+    def _prefer_next(self) -> None:
+        self._preferred += 1
+        if self.transport == "http":
+            self._preferred %= len(self._targets)
+
+    # ------------------------------------------------------------ calls
+    def request(self, endpoint: str, body: dict | None = None) -> dict:
+        """One call with retries: 429 and 503 wait Retry-After (503 first tries another replica),
+        transport errors move to the next replica; other errors raise at once."""
+        last: Exception | None = None
+        for attempt in range(self.retries + 1):
+            candidates = self._candidates()
+            target = candidates[0]
+            try:
+                return target.call(endpoint, body, self.timeout_s)
+            except ServerError as e:
+                if e.status not in RETRYABLE:
+                    raise
+                last = e
+                if e.status == 503 and len(candidates) > 1:
+                    self._prefer_next()
+                    continue
+                wait = e.retry_after if e.retry_after is not None else self.backoff_s * 2 ** attempt
+            except TransportError as e:
+                last = e
+                self._prefer_next()
+                if len(candidates) > 1:
+                    continue
+                wait = self.backoff_s * 2 ** attempt
+            if attempt < self.retries:
+                time.sleep(min(wait, self.max_wait_s))
+        assert last is not None
+        raise last
+
+    def steer(self, task: str, observation: dict, plans, k: int | None = None, deadline_ms: float | None = None,
+              request_id: str | None = None, return_plans: bool = True, return_latents: bool = False) -> dict:
+        body = _drop_none({"task": task, "observation": _as_observation(observation),
+                           "plans": np.asarray(plans, dtype=np.float32), "k": k, "deadline_ms": deadline_ms,
+                           "request_id": request_id})
+        if not return_plans or return_latents:
+            body["return"] = {"plans": return_plans, "latents": return_latents}
+        return self.request("steer", body)
+
+    def narrate(self, observation: dict, plans, deadline_ms: float | None = None,
+                request_id: str | None = None) -> dict:
+        return self.request("narrate", _drop_none({"observation": _as_observation(observation),
+                                                   "plans": np.asarray(plans, dtype=np.float32),
+                                                   "deadline_ms": deadline_ms, "request_id": request_id}))
+
+    def verify(self, task: str, *, observation: dict | None = None, plans=None, narrations: Sequence[str] | None = None,
+               deadline_ms: float | None = None, request_id: str | None = None) -> dict:
+        body = _drop_none({"task": task, "deadline_ms": deadline_ms, "request_id": request_id,
+                           "narrations": list(narrations) if narrations is not None else None})
+        if observation is not None or plans is not None:
+            body["observation"] = _as_observation(observation)
+            body["plans"] = np.asarray(plans, dtype=np.float32)
+        return self.request("verify", body)
+
+    def info(self) -> dict:
+        return self.request("info")
+
+    def health(self) -> dict:
+        """HTTP: liveness and readiness of the preferred server. zenoh: the live servers, and whether
+        one of them answers `info` (it declares its queryables only once ready)."""
+        if self.transport == "http":
+            target = self._candidates()[0]
+            try:
+                target.call("healthz", None, self.timeout_s)
+            except (ServerError, TransportError) as e:
+                return {"server": target.name, "live": False, "ready": False, "error": str(e)}
+            try:
+                ready = target.call("readyz", None, self.timeout_s)
+                return {"server": target.name, "live": True, "ready": True, "status": ready}
+            except ServerError as e:
+                return {"server": target.name, "live": True, "ready": False, "status": e.problem}
+            except TransportError as e:
+                return {"server": target.name, "live": False, "ready": False, "error": str(e)}
+        live = self.live_servers()
+        try:
+            self._candidates()[0].call("info", None, self.timeout_s)
+            return {"servers": live, "live": bool(live), "ready": True}
+        except (ServerError, TransportError) as e:
+            return {"servers": live, "live": bool(live), "ready": False, "error": str(e)}
+
+    # ------------------------------------------------------------ zenoh pub/sub
+    def publish_steer(self, robot_id: str, task: str, observation: dict, plans, **fields) -> None:
+        """Fire a steer request on P/robots/<robot_id>/steer/request (zenoh only); results arrive on
+        the subscriber of `on_steer_result`. The newest waiting request per robot wins."""
+        import zenoh
+
+        self._need_zenoh()
+        body = _drop_none({"task": task, "observation": _as_observation(observation),
+                           "plans": np.asarray(plans, dtype=np.float32), **fields})
+        self._session.put(f"{self._prefix}/robots/{robot_id}/steer/request", codec.encode_msgpack(body),
+                          encoding=zenoh.Encoding(codec.MSGPACK),
+                          attachment=f"Bearer {self.api_key}".encode() if self.api_key else None)
+
+    def on_steer_result(self, robot_id: str, callback: Callable[[dict | None, ServerError | None], None]):
+        """Call callback(result, None) for each result, or callback(None, ServerError) for a problem."""
+        self._need_zenoh()
+
+        def handle(sample) -> None:
+            data = sample.payload.to_bytes()
+            if str(sample.encoding).startswith(codec.PROBLEM_JSON):
+                problem = _problem_from_bytes(data)
+                callback(None, ServerError(int(problem.get("status", 500)), problem, server="zenoh-pubsub"))
+            else:
+                callback(codec.decode_msgpack(data), None)
+
+        sub = self._session.declare_subscriber(f"{self._prefix}/robots/{robot_id}/steer/result", handle)
+        self._declared.append(sub)
+        return sub
+
+    def _need_zenoh(self) -> None:
+        if self.transport != "zenoh":
+            raise RuntimeError("pub/sub needs a zenoh client (Client.zenoh(...))")
+
+    # ------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        for entity in self._declared:
+            try:
+                entity.undeclare()
+            except Exception:  # session already closed
+                pass
+        self._declared.clear()
+        for t in self._targets:
+            t.close()
+        if self._own_session and self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

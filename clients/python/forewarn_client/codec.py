@@ -1,0 +1,198 @@
+"""The wire codec shared by the service and the robot client.
+
+msgpack carries numpy arrays as openpi-style maps {"__ndarray__": true, "data": bytes, "dtype": "<f4",
+"shape": [...]}; JSON carries them as nested lists. Only plain numeric and bool dtypes cross the wire:
+object, structured and complex arrays are refused, so nothing is ever unpickled. Decoding errors carry
+the location of the offending field (`loc`), so the service can answer a 422 that names it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+MSGPACK = "application/msgpack"
+JSON = "application/json"
+PROBLEM_JSON = "application/problem+json"
+MSGPACK_ALIASES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
+WIRE_KINDS = "biuf"  # bool, signed, unsigned, float: the only dtype kinds we accept
+REQUEST_FILE_FORMAT = "forewarn-requests/1"
+
+
+class CodecError(ValueError):
+    """A payload that cannot be decoded; `loc` is the path to the offending field."""
+
+    def __init__(self, msg: str, loc: tuple[str | int, ...] = ()):
+        super().__init__(msg)
+        self.msg = msg
+        self.loc = loc
+
+
+def media_type(content_type: str | None) -> str:
+    """'application/msgpack; charset=x' -> 'application/msgpack' (lower case, aliases folded)."""
+    base = (content_type or "").split(";")[0].strip().lower()
+    return MSGPACK if base in MSGPACK_ALIASES else base
+
+
+def is_msgpack(content_type: str | None) -> bool:
+    return media_type(content_type) == MSGPACK
+
+
+# ---------------------------------------------------------------- msgpack
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in WIRE_KINDS:
+            raise TypeError(f"refusing to encode array of dtype {obj.dtype} (only bool/int/uint/float)")
+        arr = np.ascontiguousarray(obj)
+        return {"__ndarray__": True, "data": arr.tobytes(), "dtype": arr.dtype.str, "shape": list(arr.shape)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def encode_msgpack(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
+
+
+def _no_duplicates(pairs: list[tuple[Any, Any]]) -> dict:
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise CodecError(f"duplicate key {k!r}", (str(k),))
+        out[k] = v
+    return out
+
+
+def _array_from_map(m: dict, loc: tuple) -> np.ndarray:
+    extra = set(m) - {"__ndarray__", "data", "dtype", "shape"}
+    if extra:
+        raise CodecError(f"unexpected keys in ndarray map: {sorted(map(str, extra))}", loc)
+    data, dtype, shape = m.get("data"), m.get("dtype"), m.get("shape")
+    if not isinstance(data, bytes):
+        raise CodecError("ndarray 'data' must be bytes", loc)
+    if not isinstance(dtype, str):
+        raise CodecError("ndarray 'dtype' must be a string such as '<f4'", loc)
+    try:
+        dt = np.dtype(dtype)
+    except TypeError as e:
+        raise CodecError(f"unknown dtype {dtype!r}", loc) from e
+    if dt.kind not in WIRE_KINDS or dt.fields is not None or dt.subdtype is not None:
+        raise CodecError(f"dtype {dtype!r} is not allowed (only bool/int/uint/float)", loc)
+    if not isinstance(shape, list | tuple) or not all(type(s) is int and s >= 0 for s in shape):
+        raise CodecError("ndarray 'shape' must be a list of non-negative integers", loc)
+    expected = math.prod(shape) * dt.itemsize
+    if expected != len(data):
+        raise CodecError(f"ndarray shape {list(shape)} x {dt.str} needs {expected} bytes, got {len(data)}", loc)
+    return np.frombuffer(data, dtype=dt).reshape(shape)
+
+
+def _from_wire(obj: Any, loc: tuple) -> Any:
+    if isinstance(obj, dict):
+        if obj.get("__ndarray__") is True:
+            return _array_from_map(obj, loc)
+        if obj.get("__npgeneric__") is True:  # openpi encodes numpy scalars this way
+            return obj.get("data")
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise CodecError(f"map keys must be strings, got {type(k).__name__}", loc)
+            out[k] = _from_wire(v, (*loc, k))
+        return out
+    if isinstance(obj, list):
+        return [_from_wire(v, (*loc, i)) for i, v in enumerate(obj)]
+    if isinstance(obj, msgpack.ExtType | msgpack.Timestamp):
+        raise CodecError("msgpack extension types are not allowed", loc)
+    return obj
+
+
+def decode_msgpack(data: bytes) -> Any:
+    try:
+        raw = msgpack.unpackb(data, raw=False, object_pairs_hook=_no_duplicates, strict_map_key=False)
+    except CodecError:
+        raise
+    except UnicodeDecodeError as e:
+        raise CodecError(f"invalid UTF-8 in a msgpack string: {e.reason}") from e
+    except (ValueError, msgpack.UnpackException, TypeError) as e:  # truncated, extra data, bad format
+        raise CodecError(f"invalid msgpack: {e}") from e
+    return _from_wire(raw, ())
+
+
+# ---------------------------------------------------------------- JSON
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in WIRE_KINDS:
+            raise TypeError(f"refusing to encode array of dtype {obj.dtype}")
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def encode_json(obj: Any) -> bytes:
+    return json.dumps(obj, default=_json_default, separators=(",", ":")).encode()
+
+
+def decode_json(data: bytes) -> Any:
+    # NaN/Infinity literals are parsed so that validation can name the field that holds them.
+    try:
+        return json.loads(data, object_pairs_hook=_no_duplicates)
+    except CodecError:
+        raise
+    except UnicodeDecodeError as e:
+        raise CodecError(f"body is not UTF-8: {e.reason}") from e
+    except json.JSONDecodeError as e:
+        raise CodecError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+    except RecursionError as e:
+        raise CodecError("JSON nested too deeply") from e
+
+
+# ---------------------------------------------------------------- by content type
+
+
+def encode(obj: Any, content_type: str) -> bytes:
+    return encode_msgpack(obj) if is_msgpack(content_type) else encode_json(obj)
+
+
+def decode(data: bytes, content_type: str | None) -> Any:
+    return decode_msgpack(data) if is_msgpack(content_type) else decode_json(data)
+
+
+# ---------------------------------------------------------------- recorded request files
+
+def write_request_file(path: str | Path, requests: list[dict], endpoint: str = "steer") -> Path:
+    """Record requests for replay by `forewarn-client`: {"format", "endpoint", "requests": [...]},
+    msgpack when the name ends in .msgpack/.mpk, else JSON."""
+    path = Path(path)
+    doc = {"format": REQUEST_FILE_FORMAT, "endpoint": endpoint, "requests": list(requests)}
+    path.write_bytes(encode_msgpack(doc) if path.suffix in (".msgpack", ".mpk") else encode_json(doc))
+    return path
+
+
+def read_request_file(path: str | Path) -> tuple[str, list[dict]]:
+    """-> (endpoint, requests). A file holding a single request object is read as a list of one."""
+    path = Path(path)
+    data = path.read_bytes()
+    doc = decode_msgpack(data) if path.suffix in (".msgpack", ".mpk") else decode_json(data)
+    if isinstance(doc, dict) and "requests" in doc:
+        if doc.get("format", REQUEST_FILE_FORMAT) != REQUEST_FILE_FORMAT:
+            raise CodecError(f"unsupported request file format {doc.get('format')!r}", ("format",))
+        requests = doc["requests"]
+        if not isinstance(requests, list) or not all(isinstance(r, dict) for r in requests):
+            raise CodecError("'requests' must be a list of request objects", ("requests",))
+        return str(doc.get("endpoint", "steer")), requests
+    if isinstance(doc, dict):
+        return "steer", [doc]
+    raise CodecError("a request file holds a request object or {'requests': [...]}")

@@ -1,0 +1,326 @@
+"""The HTTP frontend (DESIGN §4): FastAPI over the engine, JSON or msgpack by content negotiation,
+RFC 7807 problems for every error, X-Request-Id on every response, optional bearer API key."""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import anyio
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from forewarn_client import codec
+from prometheus_client import CONTENT_TYPE_LATEST
+from starlette.datastructures import MutableHeaders
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from . import __version__, info
+from .engine import Engine, Job
+from .errors import NotReady, Problem, ShuttingDown, error_item
+from .metrics import Metrics
+from .schemas import (
+    REQUEST_ID_PATTERN,
+    NarrateRequest,
+    NarrateResponse,
+    ProblemDoc,
+    SteerRequest,
+    SteerResponse,
+    VerifyRequest,
+    VerifyResponse,
+)
+from .settings import Settings
+from .spec import parse_request
+
+log = logging.getLogger("forewarn.http")
+STATIC = Path(__file__).parent / "static"
+ENDPOINTS = {"/steer", "/narrate", "/verify", "/info", "/healthz", "/readyz", "/metrics", "/stats", "/dashboard",
+             "/openapi.json", "/docs"}
+_RID = __import__("re").compile(REQUEST_ID_PATTERN)
+OFFLOAD_BYTES = 256 * 1024  # decode bodies larger than this off the event loop
+
+
+def problem_response(p: Problem, request: Request | None = None) -> Response:
+    rid = request.state.request_id if request is not None and hasattr(request.state, "request_id") else None
+    doc = p.to_dict(instance=request.url.path if request is not None else None, request_id=rid)
+    return Response(codec.encode_json(doc), status_code=p.status, media_type=codec.PROBLEM_JSON, headers=p.headers)
+
+
+class RequestContext:
+    """Pure ASGI middleware: request id, latency and status metrics, and a problem document (instead
+    of a bare 500) for anything unexpected."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        sent = dict(scope.get("headers") or [])
+        given = sent.get(b"x-request-id", b"").decode("latin-1")
+        state = scope.setdefault("state", {})
+        state["request_id"] = given if _RID.match(given) else uuid.uuid4().hex
+        state["request_id_given"] = bool(_RID.match(given))
+        state["received"] = time.perf_counter()
+        status = {"code": 500, "started": False}
+
+        async def send_with_id(message):
+            if message["type"] == "http.response.start":
+                status["code"], status["started"] = message["status"], True
+                MutableHeaders(scope=message)["X-Request-Id"] = state["request_id"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        except Exception:
+            log.exception("unhandled error on %s", scope.get("path"))
+            if not status["started"]:
+                p = Problem(500, "internal-error", "internal error; the request id is in the logs")
+                doc = p.to_dict(instance=scope.get("path"), request_id=state["request_id"])
+                await send_with_id({"type": "http.response.start", "status": 500,
+                                    "headers": [(b"content-type", codec.PROBLEM_JSON.encode())]})
+                await send({"type": "http.response.body", "body": codec.encode_json(doc)})
+        finally:
+            path = scope.get("path", "")
+            self.metrics.observe_request(path.lstrip("/") if path in ENDPOINTS else "other", status["code"], "http",
+                                         time.perf_counter() - state["received"])
+
+
+def _check_auth(request: Request) -> None:
+    key = request.app.state.settings.api_key
+    if key is None:
+        return
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(token.strip().encode(), key.get_secret_value().encode()):
+        raise Problem(401, "unauthorized", "missing or wrong API key (Authorization: Bearer <key>)",
+                      headers={"WWW-Authenticate": 'Bearer realm="forewarn"'})
+
+
+def _response_type(request: Request, request_type: str) -> str:
+    accept = request.headers.get("accept", "")
+    if any(codec.is_msgpack(part) for part in accept.split(",")):
+        return codec.MSGPACK
+    if "application/json" in accept:
+        return codec.JSON
+    return request_type
+
+
+def _encoded(obj, request: Request, request_type: str = codec.JSON, status_code: int = 200) -> Response:
+    media = _response_type(request, request_type)
+    return Response(codec.encode(obj, media), status_code=status_code, media_type=media)
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    length = request.headers.get("content-length")
+    if length and length.isdigit() and int(length) > limit:
+        raise Problem(413, "payload-too-large", f"body of {length} bytes, the limit is {limit}",
+                      [error_item(["body"], f"{length} bytes, the limit is {limit}")])
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise Problem(413, "payload-too-large", f"body over the limit of {limit} bytes",
+                          [error_item(["body"], f"more than {limit} bytes")])
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _require_ready(engine: Engine) -> None:
+    if engine.state in ("loading", "failed"):
+        raise NotReady(engine.settings.retry_after_s)
+    if engine.state != "ready":
+        raise ShuttingDown(engine.settings.retry_after_s)
+
+
+async def _model_call(request: Request, endpoint: str) -> Response:
+    settings, engine = request.app.state.settings, request.app.state.engine
+    _check_auth(request)
+    content_type = codec.media_type(request.headers.get("content-type")) or codec.JSON
+    if content_type not in (codec.JSON, codec.MSGPACK):
+        raise Problem(415, "unsupported-media-type", f"Content-Type {content_type!r}; send application/json "
+                      "or application/msgpack", [error_item(["header", "content-type"], "unsupported")])
+    body = await _read_body(request, settings.max_body_bytes)
+    _require_ready(engine)
+    args = (endpoint, body, content_type, engine.spec, settings)
+    req = (await anyio.to_thread.run_sync(parse_request, *args) if len(body) > OFFLOAD_BYTES
+           else parse_request(*args))
+    state = request.state
+    if req.request_id and not state.request_id_given:
+        state.request_id = req.request_id
+    job = Job(endpoint, req, state.request_id, req.deadline_ms or settings.default_deadline_ms, "http",
+              received=state.received)
+    result = await engine.run(job)
+    if len(body) > OFFLOAD_BYTES:
+        return await anyio.to_thread.run_sync(_encoded, result, request, content_type)
+    return _encoded(result, request, content_type)
+
+
+def _body_doc(model: type, description: str) -> dict:
+    ref = {"$ref": f"#/components/schemas/{model.__name__}"}
+    return {"requestBody": {"required": True, "description": description,
+                            "content": {codec.JSON: {"schema": ref}, codec.MSGPACK: {"schema": ref}}}}
+
+
+def _responses(model: type | None, *codes: int) -> dict:
+    problem = {"content": {codec.PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/ProblemDoc"}}}}
+    out: dict = {code: {**problem, "description": desc} for code, desc in (
+        (401, "missing or wrong API key"), (413, "body or counts over the limits in /info"),
+        (415, "unsupported content type"), (422, "invalid request; errors name the fields"),
+        (429, "queue full; see Retry-After"), (503, "loading or shutting down; see Retry-After"),
+        (504, "deadline passed")) if code in codes}
+    if model is not None:
+        ref = {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}
+        out[200] = {"description": "OK", "content": {codec.JSON: ref, codec.MSGPACK: ref}}
+    return out
+
+
+MODEL_ERRORS = (401, 413, 415, 422, 429, 503, 504)
+DOC_MODELS = (SteerRequest, NarrateRequest, VerifyRequest, SteerResponse, NarrateResponse, VerifyResponse,
+              ProblemDoc)
+
+
+def build_openapi(app: FastAPI) -> dict:
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    components = schema.setdefault("components", {})
+    schemas = components.setdefault("schemas", {})
+    for model in DOC_MODELS:
+        js = model.model_json_schema(by_alias=True, ref_template="#/components/schemas/{model}")
+        schemas.update(js.pop("$defs", {}))
+        schemas[model.__name__] = js
+    components["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer",
+                                                "description": "only when the server has an API key"}}
+    app.openapi_schema = schema
+    return schema
+
+
+def create_app(settings: Settings | None = None, bundle=None, engine: Engine | None = None,
+               bridge_factory: Callable | None = None) -> FastAPI:
+    """The HTTP app. Its lifespan loads settings.bundle (or uses `bundle`, already loaded) in a
+    background thread, warms the engine up, then starts the zenoh bridge when settings.zenoh is on."""
+    settings = settings or Settings()
+    engine = engine or Engine(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        loader = threading.Thread(target=_load, args=(app,), name="forewarn-load", daemon=True)
+        loader.start()
+        try:
+            yield
+        finally:
+            engine.begin_shutdown()
+            if app.state.bridge is not None:
+                await asyncio.to_thread(app.state.bridge.close)
+            await asyncio.to_thread(engine.close)
+
+    def _load(app: FastAPI) -> None:
+        try:
+            loaded = bundle
+            if loaded is None:
+                from models.bundle import Bundle
+
+                loaded = Bundle.load(settings.bundle, device=settings.device)
+            engine.start(loaded)
+        except Exception as e:
+            if engine.state != "failed":
+                engine.fail(f"{type(e).__name__}: {e}")
+            log.exception("could not load the bundle %s", settings.bundle)
+            if app.state.on_fatal is not None:
+                app.state.on_fatal(engine.error)
+            return
+        if settings.zenoh and engine.state == "ready":
+            from .zenoh_bridge import ZenohBridge
+
+            app.state.bridge = (bridge_factory or ZenohBridge)(engine, settings)
+            app.state.bridge.start()
+
+    app = FastAPI(title="FOREWARN steering service", version=__version__, lifespan=lifespan,
+                  description="Run-time policy steering: aggregate plans, imagine them with a world model, "
+                              "narrate them with a latent-aligned LM, choose and judge.")
+    app.state.settings, app.state.engine, app.state.bridge, app.state.on_fatal = settings, engine, None, None
+    app.add_middleware(RequestContext, metrics=engine.metrics)
+    app.openapi = lambda: build_openapi(app)
+
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem):
+        return problem_response(exc, request)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        kinds = {404: "not-found", 405: "method-not-allowed"}
+        p = Problem(exc.status_code, kinds.get(exc.status_code, "http-error"), str(exc.detail),
+                    [error_item(["path"], str(exc.detail))], headers=dict(exc.headers or {}))
+        return problem_response(p, request)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errors = [error_item(err["loc"], err["msg"]) for err in exc.errors()]
+        return problem_response(Problem(422, "validation-error", "invalid request", errors), request)
+
+    @app.get("/healthz", summary="liveness: the process answers")
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="readiness: 200 once the bundle is loaded and warmed up",
+             responses={503: {"description": "loading, failed or shutting down"}})
+    async def readyz(request: Request):
+        bridge = request.app.state.bridge
+        zenoh_state = bridge.status() if bridge is not None else {"state": "off" if not settings.zenoh else "idle"}
+        if engine.ready:
+            return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
+        p = NotReady(settings.retry_after_s) if engine.state in ("loading", "failed") else \
+            ShuttingDown(settings.retry_after_s)
+        doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
+        if engine.error:
+            doc["detail"] = f"bundle failed to load: {engine.error}"
+        return JSONResponse(doc, status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    async def metrics():
+        return Response(engine.metrics.prometheus(), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/info", summary="bundle, observation and action spec, limits, versions",
+             responses=_responses(None, 401, 503))
+    async def get_info(request: Request):
+        _check_auth(request)
+        _require_ready(engine)
+        return _encoded(info.service_info(engine, settings, request.app.state.bridge), request)
+
+    @app.get("/stats", summary="recent latencies per stage, queue, batches, latest steer decisions (JSON)",
+             responses=_responses(None, 401))
+    async def stats(request: Request):
+        _check_auth(request)
+        return JSONResponse(engine.metrics.snapshot())
+
+    @app.get("/dashboard", summary="live latency page", response_class=HTMLResponse)
+    async def dashboard():
+        return HTMLResponse((STATIC / "dashboard.html").read_text())
+
+    @app.post("/steer", summary="N plans -> K modes, imagined, narrated, chosen and judged",
+              openapi_extra=_body_doc(SteerRequest, "task, observation and N plans"),
+              responses=_responses(SteerResponse, *MODEL_ERRORS))
+    async def steer(request: Request):
+        return await _model_call(request, "steer")
+
+    @app.post("/narrate", summary="observation + M plans -> M narrations",
+              openapi_extra=_body_doc(NarrateRequest, "observation and M plans"),
+              responses=_responses(NarrateResponse, *MODEL_ERRORS))
+    async def narrate(request: Request):
+        return await _model_call(request, "narrate")
+
+    @app.post("/verify", summary="task + (observation + plans, or narrations) -> per plan ok, p_success",
+              openapi_extra=_body_doc(VerifyRequest, "task and either observation + plans or narrations"),
+              responses=_responses(VerifyResponse, *MODEL_ERRORS))
+    async def verify(request: Request):
+        return await _model_call(request, "verify")
+
+    return app

@@ -1,0 +1,237 @@
+"""Request and response schemas. Arrays arrive as numpy (msgpack) or nested lists (JSON) and leave
+validation as numpy arrays of the wire dtype; the response models document what the service returns
+(responses are built as plain dicts so that msgpack can carry their arrays as binary)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainValidator,
+    StrictBool,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from .errors import error_item, field_problem
+
+REQUEST_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
+
+
+def _number_array(value: Any, ndim: int, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError) as e:  # ragged nested lists
+        raise PydanticCustomError("array", f"must be a rectangular {what} array of numbers") from e
+    if arr.dtype.kind not in "biuf":
+        raise PydanticCustomError("array", f"must be a {what} array of numbers, got dtype {arr.dtype}")
+    if arr.ndim != ndim:
+        raise PydanticCustomError("array", f"must be a {what} array ({ndim} dimensions), got shape {list(arr.shape)}")
+    return arr
+
+
+def _finite_float32(value: Any, ndim: int, what: str) -> np.ndarray:
+    arr = _number_array(value, ndim, what)
+    with np.errstate(over="ignore"):
+        out = arr.astype(np.float32)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        where = [int(i) for i in np.argwhere(bad)[0]]
+        raise PydanticCustomError("finite", f"contains NaN or Inf (or a value beyond float32), first at index {where}")
+    return out
+
+
+def _image(value: Any) -> np.ndarray:
+    arr = _number_array(value, 3, "[H,W,3] uint8")
+    if arr.dtype.kind not in "ui":
+        raise PydanticCustomError("dtype", f"must hold uint8 pixel values 0..255, got dtype {arr.dtype}")
+    if arr.shape[-1] != 3:
+        raise PydanticCustomError("array", f"must be [H,W,3] (RGB), got shape {list(arr.shape)}")
+    if arr.dtype != np.uint8 and arr.size and (arr.min() < 0 or arr.max() > 255):
+        raise PydanticCustomError("range", "pixel values must be within 0..255")
+    return arr.astype(np.uint8, copy=False)
+
+
+def _nested(depth: int, description: str, items: dict) -> dict:
+    schema: dict = items
+    for _ in range(depth):
+        schema = {"type": "array", "items": schema}
+    return {**schema, "description": description}
+
+
+_NUM = {"type": "number"}
+Plans = Annotated[np.ndarray, PlainValidator(lambda v: _finite_float32(v, 3, "[N,T,A]")),
+                  WithJsonSchema(_nested(3, "plans [N,T,A], float32, the robot's action space", _NUM))]
+Vector = Annotated[np.ndarray, PlainValidator(lambda v: _finite_float32(v, 1, "[D]")),
+                   WithJsonSchema(_nested(1, "proprio [D], float32, robot units", _NUM))]
+Image = Annotated[np.ndarray, PlainValidator(_image),
+                  WithJsonSchema(_nested(3, "image [H,W,3] uint8 RGB",
+                                         {"type": "integer", "minimum": 0, "maximum": 255}))]
+Matrix = Annotated[Any, WithJsonSchema(_nested(2, "[T,A] float32", _NUM))]
+Latents = Annotated[Any, WithJsonSchema(_nested(2, "[n_states, D] float32", _NUM))]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, populate_by_name=True)
+
+
+class Observation(_Strict):
+    images: dict[StrictStr, Image] = Field(description="camera name -> [H,W,3] uint8 image")
+    proprio: Vector
+
+
+class ReturnFlags(_Strict):
+    plans: StrictBool = Field(True, description="include each candidate's plan")
+    latents: StrictBool = Field(False, description="include each candidate's latent states [16, D]")
+
+
+class _Request(_Strict):
+    deadline_ms: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                      description="answer within this many ms or get 504")
+    request_id: str | None = Field(None, pattern=REQUEST_ID_PATTERN,
+                                   description="echoed back (over HTTP the X-Request-Id header wins)")
+
+
+def _task_field():
+    return Field(min_length=1, description="the task description the plan must fulfil")
+
+
+class _Task(_Request):
+    task: StrictStr = _task_field()
+
+    @field_validator("task")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        if not v.strip():
+            raise PydanticCustomError("blank", "must not be blank")
+        return v
+
+
+class SteerRequest(_Task):
+    observation: Observation
+    plans: Plans
+    k: StrictInt | None = Field(None, ge=1, description="number of modes (default in /info)")
+    return_: ReturnFlags = Field(default_factory=ReturnFlags, alias="return")
+
+
+class NarrateRequest(_Request):
+    observation: Observation
+    plans: Plans
+    return_: ReturnFlags = Field(default_factory=ReturnFlags, alias="return")
+
+
+class VerifyRequest(_Task):
+    observation: Observation | None = None
+    plans: Plans | None = None
+    narrations: list[StrictStr] | None = Field(None, min_length=1,
+                                               description="judge these instead of imagining plans")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> VerifyRequest:
+        with_plans = self.observation is not None or self.plans is not None
+        if with_plans == (self.narrations is not None):
+            raise PydanticCustomError("source", "give either observation + plans, or narrations")
+        if with_plans and (self.observation is None or self.plans is None):
+            raise PydanticCustomError("source", "observation and plans go together")
+        return self
+
+
+REQUESTS: dict[str, type[_Request]] = {"steer": SteerRequest, "narrate": NarrateRequest, "verify": VerifyRequest}
+
+
+def validate_request(endpoint: str, body: Any) -> _Request:
+    """Body (decoded) -> request model; pydantic errors become one 422 naming every bad field."""
+    if not isinstance(body, dict):
+        raise field_problem(422, [error_item(["body"], "must be an object")])
+    try:
+        return REQUESTS[endpoint].model_validate(body)
+    except ValidationError as e:
+        raise field_problem(422, [error_item(["body", *err["loc"]], err["msg"])
+                                  for err in e.errors(include_url=False)]) from None
+
+
+# ---------------------------------------------------------------- responses (documentation + tests)
+
+
+class Timings(BaseModel):
+    queue: float
+    aggregate: float = 0.0
+    world_model: float = 0.0
+    narrate: float = 0.0
+    verify: float = 0.0
+    total: float
+
+
+class BatchInfo(BaseModel):
+    size: int = Field(description="requests in the batch this one ran in")
+    candidates: int = Field(description="plans imagined and narrated in that batch")
+
+
+class Candidate(BaseModel):
+    plan: Matrix | None = None
+    members: list[int] = Field(description="indices of the input plans in this mode")
+    narration: str
+    score: float = Field(description="the verifier's choice probability")
+    p_success: float = Field(description="the failure monitor's probability that this plan fulfils the task")
+    ok: bool = Field(description="p_success >= abstain_threshold")
+    latents: Latents | None = None
+
+
+class SteerResponse(BaseModel):
+    request_id: str
+    chosen: int = Field(description="index into candidates of the plan to execute (best even when abstaining)")
+    plan: Matrix
+    candidates: list[Candidate]
+    abstain: bool = Field(description="no candidate is judged acceptable: the robot should not execute")
+    threshold: float
+    timings_ms: Timings
+    batch: BatchInfo
+    bundle: str
+
+
+class NarrateResponse(BaseModel):
+    request_id: str
+    narrations: list[str]
+    latents: list[Latents] | None = None
+    timings_ms: Timings
+    batch: BatchInfo
+    bundle: str
+
+
+class VerifyResult(BaseModel):
+    ok: bool
+    p_success: float
+    narration: str
+
+
+class VerifyResponse(BaseModel):
+    request_id: str
+    results: list[VerifyResult]
+    threshold: float
+    timings_ms: Timings
+    batch: BatchInfo
+    bundle: str
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+
+
+class ProblemDoc(BaseModel):
+    type: str
+    title: str
+    status: int
+    detail: str
+    errors: list[ErrorItem] = []
+    instance: str | None = None
+    request_id: str | None = None

@@ -1,0 +1,93 @@
+"""Service settings: every knob has an environment variable FOREWARN_<NAME> (lists as JSON, e.g.
+FOREWARN_ZENOH_LISTEN='["tcp/0.0.0.0:7447"]'); `forewarn serve` flags override them."""
+
+from __future__ import annotations
+
+import re
+import socket
+import uuid
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+_KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")  # a zenoh key-expression chunk without wildcards
+
+
+def default_server_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{uuid.uuid4().hex[:6]}"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="FOREWARN_", extra="ignore")
+
+    # model
+    bundle: Path = Field(REPO_ROOT / "bundles" / "cup", description="model bundle directory")
+    device: str | None = Field(None, description="torch device (cpu, cuda, cuda:1); default: cuda if present")
+    torch_threads: int | None = Field(None, ge=1, description="intra-op threads for torch on CPU")
+
+    # HTTP
+    host: str = "0.0.0.0"
+    port: int = Field(8000, ge=0, le=65535)
+    api_key: SecretStr | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
+
+    # request limits (reported by /info; over them -> 413)
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    max_plans: int = Field(256, ge=1, description="most plans per request (N, and M for narrate/verify)")
+    max_k: int = Field(16, ge=1, le=26, description="most candidate modes per steer request")
+    max_task_chars: int = Field(2000, ge=1)
+    max_narrations: int = Field(26, ge=1, le=26, description="most narrations per text-only verify request")
+    max_deadline_ms: float = Field(60_000, gt=0)
+    default_deadline_ms: float = Field(30_000, gt=0)
+
+    # engine
+    default_k: int = Field(6, ge=1, le=26)
+    queue_size: int = Field(64, ge=1, description="requests waiting beyond this get 429")
+    batch_window_ms: float = Field(5.0, ge=0, description="how long a batch waits for more requests")
+    max_batch: int = Field(16, ge=1, description="most requests in one batch")
+    max_batch_candidates: int = Field(128, ge=1, description="most plans imagined and narrated per batch")
+    retry_after_s: int = Field(1, ge=1)
+    abstain_threshold: float = Field(0.5, ge=0, le=1, description="no candidate with p_success >= this: abstain")
+    aggregation_seed: int = 0
+    warmup: bool = True
+    drain_timeout_s: float = Field(30.0, ge=0)
+    narration_tokens: int = Field(32, ge=1, le=256)
+
+    # zenoh
+    zenoh: bool = Field(True, description="start the zenoh bridge")
+    zenoh_mode: Literal["peer", "client", "router"] = "peer"
+    zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/0.0.0.0:7447"])
+    zenoh_connect: list[str] = Field(default_factory=list)
+    zenoh_multicast_scouting: bool = True
+    zenoh_prefix: str = "forewarn"
+    server_id: str = Field(default_factory=default_server_id)
+    stats_interval_s: float = Field(2.0, gt=0)
+
+    @field_validator("zenoh_prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        v = v.strip("/")
+        if not v or not all(_KEY_CHUNK.match(c) for c in v.split("/")):
+            raise ValueError("zenoh_prefix must be '/'-separated chunks of letters, digits, '_', '-', '.'")
+        return v
+
+    @field_validator("server_id")
+    @classmethod
+    def _server_id(cls, v: str) -> str:
+        if not _KEY_CHUNK.match(v) or v == "any":
+            raise ValueError("server_id must be one chunk of letters, digits, '_', '-', '.' and not 'any'")
+        return v
+
+    def limits(self) -> dict:
+        return {
+            "max_body_bytes": self.max_body_bytes,
+            "max_plans": self.max_plans,
+            "max_k": self.max_k,
+            "max_task_chars": self.max_task_chars,
+            "max_narrations": self.max_narrations,
+            "max_deadline_ms": self.max_deadline_ms,
+            "default_deadline_ms": self.default_deadline_ms,
+        }
