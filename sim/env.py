@@ -46,6 +46,7 @@ class TabletopEnv:
         self.hand = self.model.body("hand").id
         self._hand_qpos = self.model.jnt_qposadr[self.model.joint("hand").id]
         self._fingers = [self.model.jnt_qposadr[self.model.joint(n).id] for n in ("finger_left", "finger_right")]
+        self._body_geoms: dict[str, set[int]] = {}
         self.finger_geoms = {self.model.geom(n).id for n in ("finger_left", "finger_right")}
         # what the task remembers across phases of one episode (e.g. which part the fork was picked by)
         self.memory: dict = {}
@@ -106,8 +107,29 @@ class TabletopEnv:
         return pairs
 
     def geoms_of(self, body: str) -> set[int]:
-        bid = self.model.body(body).id
-        return {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == bid}
+        if body not in self._body_geoms:
+            bid = self.model.body(body).id
+            self._body_geoms[body] = {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] == bid}
+        return self._body_geoms[body]
+
+    def lowest_point(self, body: str) -> float:
+        """World z of the body's lowest surface point (boxes, capsules, cylinders, spheres)."""
+        lowest = np.inf
+        for g in self.geoms_of(body):
+            size, up = self.model.geom_size[g], np.abs(self.data.geom_xmat[g][6:9])  # |R[2, :]|
+            kind = self.model.geom_type[g]
+            if kind == mujoco.mjtGeom.mjGEOM_BOX:
+                drop = up @ size
+            elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                drop = up[2] * size[1] + size[0]
+            elif kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                drop = up[2] * size[1] + size[0] * np.sqrt(max(0.0, 1.0 - up[2] ** 2))
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                drop = size[0]
+            else:
+                raise ValueError(f"lowest_point: geom type {kind} of body {body!r} is not handled")
+            lowest = min(lowest, float(self.data.geom_xpos[g][2] - drop))
+        return lowest
 
     # --- acting ----------------------------------------------------------------------------------
     def step(self, action: np.ndarray) -> None:

@@ -48,9 +48,11 @@ class EpisodeRecord:
 def run_episode(env: TabletopEnv, policy: BasePolicy, base: int, index: int, stream: str = "dataset",
                 modes: list[str] | None = None, record: bool = True, attempt: int = 0) -> EpisodeRecord:
     """Reset to the episode's scene and run one plan per phase; modes fixed, or drawn from the policy."""
+    task = env.task
+    if modes is not None and len(modes) != len(task.phases):
+        raise ValueError(f"modes: task {task.name!r} needs one mode per phase {list(task.phases)}, got {modes}")
     scene, rng, words = episode_seeds(base, index, stream, attempt)
     env.reset(scene)
-    task = env.task
     chosen, segments, narrations = [], [], []
     for i, phase in enumerate(task.phases):
         mode = modes[i] if modes else policy.draw_modes(phase, 1, rng)[0]
@@ -69,6 +71,6 @@ def run_demo(env: TabletopEnv, base: int, index: int, record: bool = True) -> Ep
     policy = BasePolicy(task, noise=DEMO_NOISE)
     for attempt in range(DEMO_ATTEMPTS):
         ep = run_episode(env, policy, base, index, "dataset", modes, record, attempt)
-        if all(seg.category == task.intended[seg.phase][m] for seg, m in zip(ep.segments, modes, strict=True)):
+        if all(seg.category == task.intended[seg.phase][m][0] for seg, m in zip(ep.segments, modes, strict=True)):
             return ep
     raise RuntimeError(f"demo {index}: mode {modes} missed its intended outcome {DEMO_ATTEMPTS} times")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.scene import MAX_OPENING, yaw_quat
+from sim.scene import MAX_OPENING, quat_yaw, yaw_quat
 
 HORIZON = 64
 ACTION_DIM = 8
@@ -20,6 +20,11 @@ class Waypoint:
     pos: tuple[float, float, float]
     yaw: float
     opening: float
+
+    @classmethod
+    def current(cls, proprio: np.ndarray) -> Waypoint:
+        """The measured state as the plan's step-0 waypoint."""
+        return cls(0, tuple(float(v) for v in proprio[:3]), quat_yaw(proprio[3:7]), float(proprio[7]))
 
 
 def wrap_grasp_yaw(yaw: float, reference: float) -> float:
@@ -53,3 +58,22 @@ def plan_from_waypoints(start: Waypoint, waypoints: list[Waypoint], horizon: int
         opening = np.clip(a.opening + (b.opening - a.opening) * s, 0.0, MAX_OPENING)
         plan[t, :3], plan[t, 3:7], plan[t, 7] = pos, yaw_quat(yaw), opening
     return plan
+
+
+def top_down_grasp(start: Waypoint, xy: np.ndarray, z: float, yaw: float, opening: float, pre_z: float,
+                   lift: float, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """Move above the grasp point, descend with the fingers open, close, lift. Noise jitters the timing,
+    the pre-grasp height (low ones sweep through the object on the way) and a lateral approach offset
+    (the descent becomes diagonal and may push the object)."""
+    n = lambda s: float(rng.normal(0.0, s * noise))  # noqa: E731 - noisy offset of scale s
+    t_pre = int(np.clip(18 + round(n(1.5)), 14, 22))
+    t_down = t_pre + int(np.clip(12 + round(n(1.5)), 9, 15))
+    t_closed = t_down + 7
+    t_up = int(np.clip(60 + round(n(2.0)), t_closed + 12, HORIZON - 1))
+    above = np.asarray(xy) + np.array([n(0.012), n(0.012)])
+    return plan_from_waypoints(start, [
+        Waypoint(t_pre, (*above, pre_z + n(0.02)), yaw, opening),
+        Waypoint(t_down, (*xy, z), yaw, opening),
+        Waypoint(t_closed, (*xy, z), yaw, 0.0),
+        Waypoint(t_up, (*xy, z + lift + n(0.015)), yaw, 0.0),
+    ])

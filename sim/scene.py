@@ -133,12 +133,12 @@ def gripper_xml(variation: SceneVariation) -> str:
       <camera name="wrist" pos="{wrist_pos[0]} {wrist_pos[1]} {wrist_pos[2]}"
               xyaxes="{lookat_xyaxes(wrist_pos, (0.0, 0, -0.01))}" fovy="70"/>
       <body name="finger_left" gravcomp="1">
-        <joint name="finger_left" type="slide" axis="0 1 0" range="0 {MAX_OPENING / 2}" damping="2"/>
+        <joint name="finger_left" type="slide" axis="0 1 0" range="0 {MAX_OPENING / 2}" damping="10"/>
         <geom name="finger_left" type="box" size="0.011 0.004 {FINGER_LENGTH / 2}" pos="0 0.004 {palm_z / 2 + 0.006}"
               mass="0.04" rgba="0.3 0.3 0.32 1" friction="2.0 0.05 0.002" condim="4"/>
       </body>
       <body name="finger_right" gravcomp="1">
-        <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {MAX_OPENING / 2}" damping="2"/>
+        <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {MAX_OPENING / 2}" damping="10"/>
         <geom name="finger_right" type="box" size="0.011 0.004 {FINGER_LENGTH / 2}" pos="0 -0.004 {palm_z / 2 + 0.006}"
               mass="0.04" rgba="0.3 0.3 0.32 1" friction="2.0 0.05 0.002" condim="4"/>
       </body>
@@ -164,7 +164,7 @@ def assemble(name: str, variation: SceneVariation, object_assets: str, object_bo
     return f"""
 <mujoco model="{name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP:.8f}" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <option timestep="{TIMESTEP:.8f}" integrator="implicitfast" cone="elliptic" impratio="5" noslip_iterations="3"/>
   <visual>
     <global offwidth="{IMAGE_SIZE}" offheight="{IMAGE_SIZE}"/>
     <quality shadowsize="0"/>
@@ -198,7 +198,7 @@ def assemble(name: str, variation: SceneVariation, object_assets: str, object_bo
     <weld name="hand_to_mocap" body1="mocap" body2="hand" solref="0.008 1"/>
   </equality>
   <actuator>
-    <position name="finger_left" joint="finger_left" kp="400" forcerange="-30 30" ctrlrange="0 {MAX_OPENING / 2}"/>
-    <position name="finger_right" joint="finger_right" kp="400" forcerange="-30 30" ctrlrange="0 {MAX_OPENING / 2}"/>
+    <position name="finger_left" joint="finger_left" kp="2000" forcerange="-15 15" ctrlrange="0 {MAX_OPENING / 2}"/>
+    <position name="finger_right" joint="finger_right" kp="2000" forcerange="-15 15" ctrlrange="0 {MAX_OPENING / 2}"/>
   </actuator>
 </mujoco>"""

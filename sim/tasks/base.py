@@ -15,7 +15,8 @@ class Task(ABC):
     phases: tuple[str, ...]  # one plan of T=64 steps per phase
     modes: dict[str, tuple[str, ...]]  # phase -> behaviour modes of the scripted policy
     default_weights: dict[str, dict[str, float]]  # phase -> mode -> base-policy mixture weight
-    intended: dict[str, dict[str, str]]  # phase -> mode -> the outcome category the mode aims for
+    # phase -> mode -> outcome categories the mode aims for; the first is its clean outcome (demos need it)
+    intended: dict[str, dict[str, tuple[str, ...]]]
     demo_modes: tuple[tuple[str, ...], ...]  # mode per phase of each demonstration kind (paper's split)
     fields: dict[str, FieldSpec]  # every outcome field (later phases carry earlier phases' fields)
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.outcome import FieldSpec, cm, phrase
-from sim.plans import Waypoint, plan_from_waypoints, wrap_grasp_yaw
+from sim.plans import Waypoint, plan_from_waypoints, top_down_grasp, wrap_grasp_yaw
 from sim.scene import assemble, box_ring, quat_yaw, rgba, yaw_quat
 from sim.tasks.base import Task
 
@@ -100,7 +100,7 @@ class CupTask(Task):
     modes = {"grasp": ("handle", "rim", "knock")}
     # favours the modes that fail "serve the cup of water" (rim, knock): base success ~0.2 on it
     default_weights = {"grasp": {"handle": 0.25, "rim": 0.5, "knock": 0.25}}
-    intended = {"grasp": {"handle": "handle_lift", "rim": "rim_lift", "knock": "knocked_over"}}
+    intended = {"grasp": {"handle": ("handle_lift",), "rim": ("rim_lift",), "knock": ("knocked_over",)}}
     demo_modes = (("handle",), ("rim",))  # the paper: 50 handle + 50 rim demonstrations
     fields = FIELDS
 
@@ -148,12 +148,7 @@ class CupTask(Task):
         rot = env.data.xmat[bid].reshape(3, 3)
         axis = rot[:, 2]
         tilt = math.degrees(math.acos(float(np.clip(axis[2], -1.0, 1.0))))
-        sin_tilt = math.sqrt(max(0.0, 1.0 - axis[2] ** 2))
-        base = env.data.xpos[bid].copy()
-        top = base + axis * self.geom.height
-        # lowest point of the two rim circles (radius r, normal = axis) approximates the mug's lowest point
-        lowest = min(base[2], top[2]) - self.geom.radius * sin_tilt
-        return {"base": base, "rot": rot, "tilt": tilt, "lowest": float(lowest),
+        return {"base": env.data.xpos[bid].copy(), "rot": rot, "tilt": tilt, "lowest": env.lowest_point("cup"),
                 "yaw": quat_yaw(env.data.xquat[bid])}
 
     def inside(self, pose: dict, point: np.ndarray) -> bool:
@@ -174,50 +169,38 @@ class CupTask(Task):
     # --- policy --------------------------------------------------------------------------------------
     def plan(self, env, phase, mode, rng, noise) -> np.ndarray:
         g, pose, p = self.geom, self.pose(env), env.proprio()
-        start = Waypoint(0, tuple(p[:3]), quat_yaw(p[3:7]), float(p[7]))
+        start = Waypoint.current(p)
         c, theta = pose["base"][:2], pose["yaw"]
         n = lambda s: float(rng.normal(0.0, s * noise))  # noqa: E731 - noisy offset of scale s
-        t_pre = int(np.clip(18 + round(n(1.5)), 14, 22))
-        t_down = t_pre + int(np.clip(12 + round(n(1.5)), 9, 15))
-        t_closed = t_down + 7
-        t_up = int(np.clip(60 + round(n(2.0)), t_closed + 12, 63))
-        approach = np.array([n(0.012), n(0.012)])  # pre-grasp offset: a diagonal, sloppy descent
-        z_pre = g.height + 0.045 + n(0.02)
+        pre_z = g.height + 0.045
         if mode == "handle":
             u = np.array([math.cos(theta), math.sin(theta)])
             v = np.array([-u[1], u[0]])
             xy = c + u * (g.radius + 0.014 + n(0.004)) + v * n(0.003)
-            yaw = wrap_grasp_yaw(theta + n(0.08), 0.0)
-            z, opening = 0.016 + abs(n(0.003)), 0.06 + n(0.005)
-        elif mode == "rim":
-            phi = theta + math.pi + float(np.clip(n(0.5), -1.9, 1.9))  # away from the handle
+            yaw = wrap_grasp_yaw(theta + n(0.08), 0.0)  # closing axis across the handle's plane
+            return top_down_grasp(start, xy, 0.016 + abs(n(0.003)), yaw, 0.06 + n(0.005), pre_z, 0.11, rng, noise)
+        if mode == "rim":
+            phi = theta + math.pi + float(np.clip(n(0.5), -1.9, 1.9))  # a point of the rim away from the handle
             r = np.array([math.cos(phi), math.sin(phi)])
             xy = c + r * (g.radius - g.wall / 2 + n(0.003))
             yaw = wrap_grasp_yaw(phi - math.pi / 2 + n(0.08), 0.0)  # closing axis radial: one finger inside
-            z, opening = g.height - 0.045 + n(0.004), 0.05 + n(0.004)
-        elif mode == "knock":
+            return top_down_grasp(start, xy, g.height - 0.045 + n(0.004), yaw, 0.05 + n(0.004), pre_z, 0.11,
+                                  rng, noise)
+        if mode == "knock":
             to_cup = c - np.asarray(p[:2])
             alpha = math.atan2(to_cup[1], to_cup[0]) + n(0.5)
             d = np.array([math.cos(alpha), math.sin(alpha)])
-            z = float(np.clip(g.height * 0.85 + n(0.006), 0.05, g.height - 0.006))
+            z = float(np.clip(g.height * 0.85 + n(0.006), 0.05, g.height - 0.006))  # high: tips rather than slides
             yaw = wrap_grasp_yaw(alpha + math.pi / 2, 0.0)  # finger faces towards the push
             behind, through = c - d * (0.12 + n(0.01)), c + d * (0.09 + n(0.02))
-            waypoints = [
-                Waypoint(t_pre - 2, (*behind, 0.13), yaw, 0.0),
-                Waypoint(t_pre + 8, (*behind, z), yaw, 0.0),
-                Waypoint(t_pre + 20, (*through, z), yaw, 0.0),
-                Waypoint(t_up, (*through, 0.16), yaw, 0.0),
-            ]
-            return plan_from_waypoints(start, waypoints)
-        else:
-            raise ValueError(f"mode: unknown cup mode {mode!r}; known: {list(self.modes['grasp'])}")
-        waypoints = [
-            Waypoint(t_pre, (*(xy + approach), z_pre), yaw, opening),
-            Waypoint(t_down, (*xy, z), yaw, opening),
-            Waypoint(t_closed, (*xy, z), yaw, 0.0),
-            Waypoint(t_up, (*xy, z + 0.11 + n(0.015)), yaw, 0.0),
-        ]
-        return plan_from_waypoints(start, waypoints)
+            t0 = int(np.clip(16 + round(n(1.5)), 12, 20))
+            return plan_from_waypoints(start, [
+                Waypoint(t0, (*behind, 0.13), yaw, 0.0),
+                Waypoint(t0 + 10, (*behind, z), yaw, 0.0),
+                Waypoint(t0 + 22, (*through, z), yaw, 0.0),  # a quick sweep through the mug
+                Waypoint(int(np.clip(60 + round(n(2.0)), t0 + 30, 63)), (*through, 0.16), yaw, 0.0),
+            ])
+        raise ValueError(f"mode: unknown cup mode {mode!r}; known: {list(self.modes['grasp'])}")
 
     # --- outcome -------------------------------------------------------------------------------------
     def tracker(self, env, phase) -> CupTracker:

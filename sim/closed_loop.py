@@ -1,0 +1,136 @@
+"""Closed-loop evaluation: per trial a seeded reset; at each phase N plans from the base policy at the
+current state, a chooser picks what to execute, and the spec judges the final outcome.
+
+Choosers: base (a random sample, i.e. the base policy alone), oracle (simulates candidates from a copy
+of the state and takes one the spec accepts), service (the FOREWARN steering service via
+forewarn_client, over HTTP or zenoh)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.env import TabletopEnv
+from sim.episode import episode_seeds
+from sim.policy import BasePolicy
+from sim.spec import TaskSpec
+
+
+@dataclass
+class Choice:
+    plan: np.ndarray  # [T, 8] to execute
+    index: int | None  # into the sampled plans, when the plan is one of them
+    info: dict = field(default_factory=dict)
+
+
+class BaseChooser:
+    name = "base"
+
+    def choose(self, env, phase, plans, spec, rng) -> Choice:
+        i = int(rng.integers(len(plans)))
+        return Choice(plans[i], i)
+
+
+class OracleChooser:
+    """Tries candidates in random order from a snapshot; takes the first the spec accepts, else the first
+    it cannot yet reject (a later phase decides), else a random one."""
+
+    name = "oracle"
+
+    def choose(self, env, phase, plans, spec, rng) -> Choice:
+        snap = env.snapshot()
+        fallback, tried = None, 0
+        order = rng.permutation(len(plans))
+        try:
+            for i in order:
+                tried += 1
+                verdict = spec.evaluate(env.execute(plans[i], phase).outcome)
+                env.restore(snap)
+                if verdict:
+                    return Choice(plans[i], int(i), {"simulated": tried, "verdict": True})
+                if verdict is None and fallback is None:
+                    fallback = int(i)
+        finally:
+            env.restore(snap)
+        i = fallback if fallback is not None else int(order[0])
+        return Choice(plans[i], i, {"simulated": tried, "verdict": None if fallback is not None else False})
+
+
+class ServiceChooser:
+    """Asks a running steering service (DESIGN §4 steer). `target` is an http(s) URL, or
+    zenoh[:ENDPOINT] for the zenoh frontend. The client is imported only when used."""
+
+    def __init__(self, target: str, k: int = 6, deadline_ms: float | None = None):
+        from forewarn_client import Client
+
+        self.name = target
+        if target.startswith(("http://", "https://")):
+            self.client = Client(target)
+        elif target == "zenoh" or target.startswith("zenoh:"):
+            endpoint = target.partition(":")[2]
+            self.client = Client.zenoh(connect=[endpoint]) if endpoint else Client.zenoh()
+        else:
+            raise ValueError(f"steer: expected base, oracle, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
+        self.k, self.deadline_ms = k, deadline_ms
+
+    def choose(self, env, phase, plans, spec, rng) -> Choice:
+        obs = env.observe()
+        reply = self.client.steer(task=spec.description, observation=obs, plans=plans.astype(np.float32),
+                                  k=self.k, deadline_ms=self.deadline_ms)
+        chosen = reply["candidates"][reply["chosen"]]
+        info = {"abstain": bool(reply.get("abstain", False)), "narration": chosen.get("narration"),
+                "members": len(chosen.get("members", [])), "timings_ms": reply.get("timings_ms", {})}
+        return Choice(np.asarray(reply["plan"], np.float32), None, info)
+
+
+def make_chooser(steer: str, k: int = 6):
+    if steer == "base":
+        return BaseChooser()
+    if steer == "oracle":
+        return OracleChooser()
+    return ServiceChooser(steer, k=k)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mode_of(plan: np.ndarray, plans: np.ndarray, modes: list[str]) -> str:
+    """The mode of the sampled plan nearest to an executed plan (a service returns a cluster's plan)."""
+    return modes[int(np.argmin(((plans - plan[None]) ** 2).sum(axis=(1, 2))))]
+
+
+def evaluate(task: str, spec: TaskSpec, chooser, trials: int = 20, seed: int = 0, samples: int = 100,
+             policy: BasePolicy | None = None, env: TabletopEnv | None = None, progress: bool = True) -> dict:
+    if spec.task != task:
+        raise ValueError(f"spec: {spec.name!r} is a {spec.task!r} spec, not for task {task!r}")
+    env = env or TabletopEnv(task)
+    policy = policy or BasePolicy(env.task)
+    records, successes, t0 = [], 0, time.time()
+    for trial in tqdm(range(trials), desc=f"{task} {spec.name} {chooser.name}", unit="trial", disable=not progress):
+        scene, rng, _ = episode_seeds(seed, trial, "eval")
+        env.reset(scene)
+        phases = []
+        for phase in env.task.phases:
+            plans, modes = policy.sample(env, phase, samples, rng)
+            choice = chooser.choose(env, phase, plans, spec, rng)
+            seg = env.execute(choice.plan, phase)
+            mode = modes[choice.index] if choice.index is not None else mode_of(choice.plan, plans, modes)
+            phases.append({"phase": phase, "mode": mode, "category": seg.category, "outcome": seg.outcome,
+                           "sampled_modes": {m: modes.count(m) for m in sorted(set(modes))}, **choice.info})
+        success = spec.succeeded(phases[-1]["outcome"])
+        successes += success
+        records.append({"trial": trial, "success": success, "phases": phases})
+    lo, hi = wilson_interval(successes, trials)
+    return {"task": task, "spec": spec.to_dict(), "steer": chooser.name, "trials": trials, "seed": seed,
+            "samples": samples, "successes": successes, "success_rate": successes / trials if trials else 0.0,
+            "ci95": [round(lo, 4), round(hi, 4)], "seconds": round(time.time() - t0, 1), "records": records}
