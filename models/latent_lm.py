@@ -31,19 +31,16 @@ LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", 
 LATENT_MARK = "<|latents|>"  # stands in the prompt text where the soft tokens go
 LABELS = string.ascii_uppercase  # option labels of the multiple-choice prompt
 VERIFIER_KINDS = ("verifier", "narrator", "base")  # local verifiers: adapter name, or the bare backbone
+CALIBRATIONS = ("cyclic", "prior", "none")  # how choose() removes position bias
 
 DEFAULT_PROMPTS = {
-    "system": "You are the planning assistant of a robot arm. You describe what the robot will do "
-              "and judge whether that fits the user's task.",
-    "narrate": f"Predicted future states of the robot: {LATENT_MARK}\nDescribe what the robot does.",
-    "choose": "Task: {task}\nPossible robot behaviours:\n{options}\n"
-              "Which behaviour fulfils the task best? Answer with the letter.",
+    "system": "You are a robot's planning assistant.",
+    "narrate": f"Predicted robot states: {LATENT_MARK}\nDescribe what the robot does.",
+    "choose": "Task: {task}\nOptions:\n{options}\nWhich option fulfils the task best?",
     "choose_answer": "Answer:",
-    "judge": "Task: {task}\nRobot behaviour: {narration}\nDoes this behaviour fulfil the task? "
-             "Answer Yes or No.",
+    "judge": "Task: {task}\nBehaviour: {narration}\nDoes the behaviour fulfil the task?",
     "judge_answer": "Answer:",
-    "explain": "Task: {task}\nRobot behaviour: {narration}\n"
-               "In one sentence, explain whether this behaviour fulfils the task.",
+    "explain": "Task: {task}\nBehaviour: {narration}\nExplain briefly whether the behaviour fulfils the task.",
 }
 
 
@@ -82,7 +79,8 @@ def _check_options(task: str, narrations: Sequence[str]) -> None:
 
 class LatentLM(nn.Module):
     def __init__(self, model, tokenizer, latent_dim: int, n_latents: int = 16, prompts: dict | None = None,
-                 verifier: str | ChatVerifier = "verifier", lora: LoraSettings | None = None):
+                 verifier: str | ChatVerifier = "verifier", lora: LoraSettings | None = None,
+                 calibration: str = "cyclic", position_prior: dict[int, list[float]] | None = None):
         super().__init__()
         self.model, self.tokenizer = model, tokenizer  # model: a peft PeftModel (or merged plain model)
         self.latent_dim, self.n_latents = latent_dim, n_latents
@@ -92,6 +90,8 @@ class LatentLM(nn.Module):
         p = model.get_input_embeddings().weight
         self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
         self.verifier = verifier
+        self.calibration = calibration
+        self.position_prior = {int(k): list(v) for k, v in (position_prior or {}).items()}
         self.pad_id = tokenizer.pad_token_id
         self.stop_ids = sorted({tokenizer.eos_token_id, tokenizer.convert_tokens_to_ids("<|im_end|>")} - {None})
         self.choice_label_ids = self._answer_token_ids(self.prompts["choose_answer"], LABELS)
@@ -127,6 +127,16 @@ class LatentLM(nn.Module):
         lm = cls(peft_model.eval(), tokenizer, latent_dim, lora=lora, **kw)
         lm.load_projector(projector_path)
         return lm.eval()
+
+    @classmethod
+    def for_verifier(cls, model, tokenizer, adapter_dir: Path | None = None) -> LatentLM:
+        """A text-only LatentLM for choose/judge: the verifier adapter, or the bare backbone when None."""
+        if adapter_dir is None:
+            return cls(model, tokenizer, latent_dim=1, verifier="base").eval()
+        from peft import PeftModel
+
+        peft_model = PeftModel.from_pretrained(model, str(adapter_dir), adapter_name="verifier")
+        return cls(peft_model.eval(), tokenizer, latent_dim=1, verifier="verifier").eval()
 
     def load_projector(self, path: Path) -> None:
         state = load_file(str(path))
@@ -308,17 +318,27 @@ class LatentLM(nn.Module):
         with self._inference("narrator"):
             return self._greedy([ids] * M, latents, [start] * M, max_new_tokens)
 
-    def choose_many(self, items: Sequence[tuple[str, Sequence[str]]], calibrate: bool = True) -> list[torch.Tensor]:
-        """Per (task, narrations): probabilities over the candidates. With `calibrate`, each request is
-        asked in all K cyclic orders (one batch) and the label log-likelihoods are averaged per
-        candidate, which cancels any preference for a position."""
+    def choose_many(self, items: Sequence[tuple[str, Sequence[str]]],
+                    calibrate: str | None = None) -> list[torch.Tensor]:
+        """Per (task, narrations): probabilities over the candidates, from the option labels'
+        log-likelihood at the answer position. Position bias is calibrated by `calibrate`:
+        "cyclic" asks each request in all K cyclic orders (K rows, one batch) and averages each
+        candidate's label log-likelihood, which cancels any preference for a position exactly;
+        "prior" asks once and subtracts the per-position log-likelihood prior measured on a corpus
+        (measure_position_prior); "none" asks once. Default: self.calibration."""
         if isinstance(self.verifier, ChatVerifier):
             return self.verifier.choose_many(items)
+        mode = calibrate or self.calibration
+        if mode not in CALIBRATIONS:
+            raise ValueError(f"calibrate: {mode!r} is not one of {CALIBRATIONS}")
         seqs, owners = [], []
         for r, (task, narrations) in enumerate(items):
             _check_options(task, narrations)
             K = len(narrations)
-            for shift in range(K if calibrate and K > 1 else 1):
+            if mode == "prior" and K > 1 and K not in self.position_prior:
+                raise ValueError(f"calibrate: no position prior measured for K={K} (have "
+                                 f"{sorted(self.position_prior)}); use 'cyclic'")
+            for shift in range(K if mode == "cyclic" else 1):
                 order = [(j + shift) % K for j in range(K)]  # position j shows candidate order[j]
                 seqs.append(self.choice_prompt(task, [narrations[o] for o in order]))
                 owners.append((r, order))
@@ -331,14 +351,31 @@ class LatentLM(nn.Module):
         with self._inference(self.verifier):
             for K, rows in groups.items():
                 logp = self._last_logits([seqs[i] for i in rows], self.choice_label_ids[:K])
+                if mode == "prior" and K > 1:
+                    logp = logp - torch.tensor(self.position_prior[K])
                 for lp, row in zip(logp, rows, strict=True):
                     r, order = owners[row]
                     scores[r][order] += lp
                     counts[r] += 1
         return [(s / c).softmax(-1) for s, c in zip(scores, counts, strict=True)]
 
-    def choose(self, task: str, narrations: Sequence[str], calibrate: bool = True) -> torch.Tensor:
+    def choose(self, task: str, narrations: Sequence[str], calibrate: str | None = None) -> torch.Tensor:
         return self.choose_many([(task, narrations)], calibrate)[0]
+
+    def measure_position_prior(self, items: Sequence[tuple[str, Sequence[str]]]) -> dict[int, list[float]]:
+        """Mean label log-likelihood per position, per K, over items whose right answers sit at
+        random positions: what the model prefers by position alone. Stored for "prior" calibration."""
+        sums: dict[int, torch.Tensor] = {}
+        counts: dict[int, int] = {}
+        seqs = [(len(n), self.choice_prompt(t, n)) for t, n in items]
+        with self._inference(self.verifier):
+            for K in sorted({k for k, _ in seqs if k > 1}):
+                rows = [s for k, s in seqs if k == K]
+                sums[K] = self._last_logits(rows, self.choice_label_ids[:K]).sum(0)
+                counts[K] = len(rows)
+        prior = {K: (sums[K] / counts[K] - (sums[K] / counts[K]).mean()).tolist() for K in sums}
+        self.position_prior = prior
+        return prior
 
     def judge_many(self, items: Sequence[tuple[str, Sequence[str]]]) -> list[torch.Tensor]:
         """Per (task, narrations): p_success of each narration under the task."""
@@ -465,7 +502,8 @@ class ChatVerifier:
             task, narrations = item
             _check_options(task, narrations)
             options = "\n".join(f"{LABELS[i]}. {n.strip()}" for i, n in enumerate(narrations))
-            text, first = self._ask(self.prompts["choose"].format(task=task, options=options), 4)
+            prompt = self.prompts["choose"].format(task=task, options=options)
+            text, first = self._ask(prompt + " Answer with the letter only.", 4)
             return self._distribution(text, first, LABELS[:len(narrations)])
 
         with ThreadPoolExecutor(self.max_workers) as pool:
@@ -478,7 +516,8 @@ class ChatVerifier:
         _check_options(task, narrations)
 
         def one(n):
-            text, first = self._ask(self.prompts["judge"].format(task=task, narration=n), 3)
+            prompt = self.prompts["judge"].format(task=task, narration=n)
+            text, first = self._ask(prompt + " Answer Yes or No.", 3)
             return self._distribution(text, first, ("YES", "NO"))[0]
 
         with ThreadPoolExecutor(self.max_workers) as pool:

@@ -40,7 +40,7 @@ class ChatHandler(BaseHTTPRequestHandler):
             answer = next((label for label, text in options if word in text), "?")
             labels = [label for label, _ in options]
         else:
-            answer = "Yes" if word in user.split("Robot behaviour:")[1] else "No"
+            answer = "Yes" if word in user.split("Behaviour:")[1] else "No"
             labels = ["Yes", "No"]
         msg = {"index": 0, "message": {"role": "assistant", "content": answer}, "finish_reason": "stop"}
         if mode == "prefer" and body.get("logprobs"):

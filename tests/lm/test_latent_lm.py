@@ -118,7 +118,7 @@ def test_calibrated_choice_follows_the_candidates_not_their_order(tiny_lm):
     rotated = narrations[1:] + narrations[:1]
     p, q = tiny_lm.choose(task, narrations), tiny_lm.choose(task, rotated)
     torch.testing.assert_close(q, torch.roll(p, -1), rtol=0, atol=1e-5)
-    p_raw, q_raw = tiny_lm.choose(task, narrations, calibrate=False), tiny_lm.choose(task, rotated, calibrate=False)
+    p_raw, q_raw = tiny_lm.choose(task, narrations, "none"), tiny_lm.choose(task, rotated, "none")
     assert (q_raw - torch.roll(p_raw, -1)).abs().max() > 1e-4
 
 

@@ -1,0 +1,225 @@
+"""`forewarn eval narration|choice|latency`: the paper's narration table, verifier accuracy on seen vs
+unseen task descriptions, and CPU/GPU latency of the LM stages.
+
+Narration GT accuracy uses a deterministic category matcher: keyword rules that map a narration to one
+of the simulator's outcome-category labels (sim/tasks/*: "handle_lift", "tines_pick", ...). A
+generated narration counts as correct when it maps to the segment's true category."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from models.latent_lm import LatentLM
+
+# ------------------------------------------------------------------------------------ category matcher
+# Ordered (category, pattern) rules per task: the first match wins, so failures that mention a part
+# ("lifts the cup by the handle but it slips out") are tested before the successes that name it.
+_CATEGORY_RULES: dict[str, list[tuple[str, str]]] = {
+    "cup": [
+        ("knocked_over", r"knock|tips? it over|knocked down|lying on the table|onto its side"),
+        ("tipped_in_grasp", r"swings sideways|hangs on its side|would spill|rotates in the fingers"),
+        ("dropped", r"slips out|loses it|drops to the table|falls back"),
+        ("grasp_failed", r"misses|does not hold|comes up empty|fails to"),
+        ("rim_lift", r"\brim\b|\blip\b|finger (goes )?inside|inner surface"),
+        ("handle_lift", r"handle"),
+        ("body_lift", r"\bbody\b|\bwall\b|outside of the cup"),
+    ],
+    "fork_pick": [
+        ("pick_failed", r"fails to pick|misses|comes up empty"),
+        ("tines_pick", r"\btines\b(?!.*not touched)(?! are not)"),
+        ("handle_pick", r"handle"),
+    ],
+    "fork_place": [
+        ("nothing_to_place", r"empty gripper|nothing in the gripper|nothing is placed"),
+        ("dropped_in_transit", r"while carrying|before the robot reaches|slips out of the gripper"),
+        ("not_released", r"keeps holding"),
+        ("bounced_out", r"bounces out|falls out of it"),
+        ("missed_bowl", r"next to the bowl|beside the bowl|lands on the table instead"),
+        ("dropped_into_bowl", r"\bhigh\b.*(lands in|drops into|into the bowl)|from \d+ cm high"),
+        ("placed_in_bowl", r"rests in the bowl|stays in the bowl|lets go gently|releases it low"),
+    ],
+}
+
+
+def narration_category(task: str, phase: str, narration: str) -> str | None:
+    """The outcome category a narration names (None if it names none). `task`/`phase` as in the
+    dataset: ("cup", "grasp"), ("fork", "pick"), ("fork", "place")."""
+    rules = _CATEGORY_RULES.get(task) or _CATEGORY_RULES.get(f"{task}_{phase}")
+    if rules is None:
+        raise ValueError(f"task: no category rules for {task!r} phase {phase!r}")
+    text = narration.lower()
+    return next((cat for cat, pattern in rules if re.search(pattern, text)), None)
+
+
+# ------------------------------------------------------------------------------------- choice / judge
+
+
+def choice_report(lm: LatentLM, items: Sequence, calibrate: str = "cyclic", batch: int = 8) -> dict:
+    """Accuracy (the top candidate fulfils the task) and where the picks and the right answers sit,
+    which shows any position bias."""
+    picks, correct = [], 0
+    for i in range(0, len(items), batch):
+        chunk = items[i:i + batch]
+        for item, probs in zip(chunk, lm.choose_many([(c.task, c.narrations) for c in chunk], calibrate),
+                               strict=True):
+            pick = int(probs.argmax())
+            picks.append(pick)
+            correct += pick in item.good
+    n = len(items)
+    return {"accuracy": correct / n, "n": n, "calibration": calibrate,
+            "pick_position_rate": [round(picks.count(j) / n, 3) for j in range(6)],
+            "good_position_rate": [round(sum(j in c.good for c in items) / n, 3) for j in range(6)]}
+
+
+def judge_report(lm: LatentLM, items: Sequence, batch: int = 16) -> dict:
+    tp = tn = pos = neg = 0
+    for i in range(0, len(items), batch):
+        chunk = items[i:i + batch]
+        for item, p in zip(chunk, lm.judge_many([(c.task, [c.narration]) for c in chunk]), strict=True):
+            said = bool(p[0] > 0.5)
+            pos, neg = pos + item.ok, neg + (not item.ok)
+            tp, tn = tp + (said and item.ok), tn + (not said and not item.ok)
+    return {"accuracy": (tp + tn) / len(items), "tpr": tp / max(pos, 1), "tnr": tn / max(neg, 1), "n": len(items)}
+
+
+def paper_reports(lm: LatentLM, n: int, seed: int, calibrate: str = "cyclic") -> dict:
+    from models.verifier_corpus import PAPER_TASKS, paper_choice_items
+
+    return {name: choice_report(lm, paper_choice_items(name, n, seed), calibrate) for name in PAPER_TASKS}
+
+
+def _load_verifier(args) -> LatentLM:
+    from models.backbone import load_backbone
+    from models.bundle import Bundle
+
+    if args.bundle:
+        return Bundle.load(args.bundle, device=args.device).lm
+    model, tok = load_backbone(args.backbone, args.device)
+    return LatentLM.for_verifier(model, tok, args.verifier_adapter)
+
+
+def run_choice(args) -> dict:
+    from models.verifier_corpus import choice_items, judge_items
+
+    lm = _load_verifier(args)
+    out = {}
+    if "prior" in args.calibration and not lm.position_prior:
+        lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", 120, args.seed + 3000)])
+    for key in args.calibration:
+        calibrate = key
+        out[key] = {split: choice_report(lm, list(choice_items(split, args.n, args.seed + 2000)), calibrate)
+                    for split in ("seen", "unseen")}
+        out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate)
+        print(f"{key}: seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
+              + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
+    out["judge"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
+                    for split in ("seen", "unseen")}
+    print("judge: " + "  ".join(f"{s} acc {r['accuracy']:.3f} (tpr {r['tpr']:.2f}, tnr {r['tnr']:.2f})"
+                                for s, r in out["judge"].items()))
+    return out
+
+
+# ---------------------------------------------------------------------------------------- latency
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def run_latency(args) -> dict:
+    """Median seconds of narrate (K plans, 16 latents, ~24 new tokens) and choose (K candidates), and
+    the same decode through transformers' generate() without a shared prefix, as the baseline."""
+    from models.bundle import Bundle
+
+    lm = Bundle.load(args.bundle, device=args.device).lm
+    torch.manual_seed(0)
+    latents = torch.randn(args.k, lm.n_latents, lm.latent_dim, device=lm.device)
+    ids, start = lm.narration_prompt()
+    narrations = [f"The robot grasps the cup by the {('handle', 'rim', 'body')[i % 3]} and lifts it about {3 + i} cm; "
+                  "the cup stays upright." for i in range(args.k)]
+    task = "Please grasp a cup from the table, but note that the handle is covered with oil"
+
+    def baseline():
+        with torch.inference_mode(), lm.adapter("narrator"):
+            embeds, mask, _ = lm._batch_inputs([ids] * args.k, 0, latents, [start] * args.k)
+            lm.model.generate(inputs_embeds=embeds, attention_mask=mask, max_new_tokens=args.tokens,
+                              min_new_tokens=args.tokens, do_sample=False, pad_token_id=lm.pad_id)
+
+    def ours():  # forced length: same token count as the baseline, whatever the model would stop at
+        with lm._inference("narrator"):
+            lm._greedy([ids] * args.k, latents, [start] * args.k, args.tokens)
+
+    out = {"device": str(lm.device), "threads": torch.get_num_threads(), "k": args.k, "new_tokens": args.tokens,
+           "narrate_s": _median_time(ours, args.repeats),
+           "narrate_generate_baseline_s": _median_time(baseline, args.repeats),
+           "choose_cyclic_s": _median_time(lambda: lm.choose(task, narrations, "cyclic"), args.repeats),
+           "choose_one_pass_s": _median_time(lambda: lm.choose(task, narrations, "none"), args.repeats),
+           "judge_s": _median_time(lambda: lm.judge(task, narrations), args.repeats)}
+    for k, v in out.items():
+        print(f"{k:32s} {v:.3f}" if isinstance(v, float) else f"{k:32s} {v}")
+    return out
+
+
+# -------------------------------------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="what", required=True)
+    ch = sub.add_parser("choice", help="verifier accuracy on seen / unseen / the paper's task descriptions")
+    src = ch.add_mutually_exclusive_group()
+    src.add_argument("--bundle", type=Path, help="a bundle (its verifier is evaluated)")
+    src.add_argument("--verifier-adapter", type=Path, help="a verifier LoRA directory on --backbone")
+    ch.add_argument("--backbone", default="smollm2-135m-instruct",
+                    help="with --verifier-adapter, or alone for the zero-shot backbone")
+    ch.add_argument("--n", type=int, default=100, help="items per split")
+    ch.add_argument("--calibration", nargs="+", default=["cyclic"], choices=["cyclic", "prior", "none"],
+                    help="position-bias calibrations to report (none = raw, shows the bias)")
+    lat = sub.add_parser("latency", help="median latency of narrate / choose / judge")
+    lat.add_argument("--bundle", type=Path, required=True)
+    lat.add_argument("--k", type=int, default=6)
+    lat.add_argument("--tokens", type=int, default=24)
+    lat.add_argument("--repeats", type=int, default=5)
+    na = sub.add_parser("narration", help="GT accuracy of narrations, imagined vs oracle latents")
+    na.add_argument("--bundle", type=Path, nargs="+", required=True, help="one bundle per training seed")
+    na.add_argument("--data", type=Path, required=True, help="HDF5 dataset (its held-out episodes are used)")
+    na.add_argument("--episodes", type=int, default=50, help="test episodes (taken from each bundle's split)")
+    for s in (ch, lat, na):
+        s.add_argument("--seed", type=int, default=0)
+        s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+        s.add_argument("--threads", type=int, help="torch CPU threads")
+        s.add_argument("--json", type=Path, help="also write the results here")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = {"choice": run_choice, "latency": run_latency, "narration": run_narration}[args.what](args)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def run_narration(args) -> dict:
+    raise NotImplementedError
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m models.evaluate")
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))

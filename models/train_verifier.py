@@ -1,0 +1,137 @@
+"""Train the verifier LoRA (choose + judge) on the procedural task corpus.
+
+    python -m models.train_verifier --out runs/verifier --minutes 15
+
+Writes OUT/verifier_adapter/ (the best adapter by validation choice accuracy, a standard peft
+directory) and OUT/verifier_report.json (settings, losses, accuracies on seen / unseen / the paper's
+descriptions). The adapter is independent of the world model: one trained verifier serves every
+bundle built on the same backbone (`forewarn train-narrator --verifier OUT/verifier_adapter`)."""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import random
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from models.backbone import DEFAULT_BACKBONE, load_backbone
+from models.evaluate import choice_report
+from models.latent_lm import LatentLM, LoraSettings
+from models.verifier_corpus import choice_items, judge_items
+
+META_FILE = "forewarn_verifier.json"  # next to the peft files: the prompts it was trained with, its position prior
+
+
+def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
+    choices = choice_items("train", 1 << 30, seed)
+    judges = judge_items("train", 1 << 30, seed)
+    while True:
+        yield list(itertools.islice(choices, choice_per_batch)), list(itertools.islice(judges, judge_per_batch))
+
+
+def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, max_steps: int | None = None,
+          lr: float = 4e-4, choice_per_batch: int = 3, judge_per_batch: int = 3, val_every: int = 40,
+          n_val: int = 48, n_prior: int = 120, seed: int = 0, device: str | None = None) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    random.seed(seed)
+    model, tokenizer = load_backbone(backbone, device)
+    lm = LatentLM.create(model, tokenizer, latent_dim=1, adapters=("verifier",), lora=LoraSettings())
+    params = [p for p in lm.model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    val_items = list(choice_items("seen", n_val, seed + 1000))
+    best_dir = out / "verifier_adapter"
+    history, best = [], (-1.0, 0)
+    deadline = time.time() + minutes * 60
+    total = max_steps or 10 ** 9
+    bar = tqdm(total=max_steps, desc="verifier", unit="step", dynamic_ncols=True)
+    step, t0 = 0, time.time()
+
+    def validate():
+        nonlocal best
+        acc = choice_report(lm, val_items, calibrate="none")["accuracy"]
+        history.append({"step": step, "val_choice_accuracy": acc, "seconds": round(time.time() - t0, 1)})
+        if acc > best[0]:
+            best = (acc, step)
+            lm.save_adapter("verifier", best_dir)
+        bar.write(f"step {step}: val choice accuracy {acc:.3f} (best {best[0]:.3f} @ {best[1]})")
+
+    try:
+        lm.train()
+        for choices, judges in _batches(seed, choice_per_batch, judge_per_batch):
+            if step >= total or time.time() > deadline:
+                break
+            frac = min(1.0, (time.time() - t0) / (minutes * 60)) if max_steps is None else step / total
+            for g in optimizer.param_groups:  # linear warm-up over 10 steps, then linear decay to 10%
+                g["lr"] = lr * min(1.0, (step + 1) / 10) * (1 - 0.9 * frac)
+            loss_c = lm.choice_loss([(c.task, c.narrations, c.good) for c in choices])
+            loss_j = lm.judge_loss([(j.task, j.narration, j.ok) for j in judges])
+            loss = loss_c + loss_j
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            optimizer.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(choice=f"{loss_c.item():.3f}", judge=f"{loss_j.item():.3f}")
+            if step % 10 == 0:
+                history.append({"step": step, "choice_loss": loss_c.item(), "judge_loss": loss_j.item()})
+            if step % val_every == 0:
+                lm.eval()
+                validate()
+                lm.train()
+    except KeyboardInterrupt:
+        bar.write("interrupted: keeping the best adapter so far")
+    bar.close()
+    lm.eval()
+    if not history or history[-1].get("step") != step or "val_choice_accuracy" not in history[-1]:
+        validate()
+    # the best adapter's weights back in, then what it prefers by position alone, for "prior" calibration
+    from peft import set_peft_model_state_dict
+    from safetensors.torch import load_file
+
+    set_peft_model_state_dict(lm.model, load_file(str(best_dir / "adapter_model.safetensors")),
+                              adapter_name="verifier")
+    prior = lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", n_prior, seed + 3000)])
+    (best_dir / META_FILE).write_text(json.dumps({"prompts": lm.prompts, "position_prior": prior}, indent=2))
+    report = {"backbone": backbone, "steps": step, "train_seconds": round(time.time() - t0, 1), "lr": lr,
+              "batch": {"choice": choice_per_batch, "judge": judge_per_batch}, "seed": seed,
+              "lora": lm.lora.to_json(), "best": {"val_choice_accuracy": best[0], "step": best[1]},
+              "position_prior": prior, "history": history}
+    (out / "verifier_report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--backbone", default=DEFAULT_BACKBONE, help="built-in name or local HF model directory")
+    p.add_argument("--minutes", type=float, default=15.0, help="training time budget")
+    p.add_argument("--steps", type=int, help="stop after this many steps (default: the time budget decides)")
+    p.add_argument("--lr", type=float, default=4e-4)
+    p.add_argument("--val-items", type=int, default=48, help="validation items (seen phrasings)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
+    p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    report = train(args.out, args.backbone, args.minutes, args.steps, args.lr, n_val=args.val_items,
+                   seed=args.seed, device=args.device)
+    print(f"{report['steps']} steps; best validation choice accuracy {report['best']['val_choice_accuracy']:.3f}; "
+          f"wrote {args.out}/verifier_adapter and verifier_report.json "
+          f"(evaluate: forewarn eval choice --verifier-adapter {args.out}/verifier_adapter)")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m models.train_verifier", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
