@@ -1,0 +1,118 @@
+"""Fixtures for the deployment tests: the real service app on a free loopback port (tiny random bundle),
+requests to it, and Debian's chromium driven by selenium."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+REPO = Path(__file__).resolve().parents[2]
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-dev-shm-usage", "--window-size=1440,1900")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveService:
+    """uvicorn serving service.app.create_app in a thread; `client` talks to it over real HTTP."""
+
+    def __init__(self, bundle_dir: Path):
+        import uvicorn
+
+        from service.app import create_app
+        from service.settings import Settings
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.app = create_app(Settings(bundle=bundle_dir, zenoh=False, torch_threads=1, batch_window_ms=20))
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn-deploy-tests", daemon=True)
+        self.thread.start()
+        self.client = httpx.Client(base_url=self.url, timeout=60)
+        self._wait_ready(120)
+        self.info = self.client.get("/info").json()
+
+    def _wait_ready(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                if self.client.get("/readyz").status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise TimeoutError(f"the service at {self.url} did not turn ready in {timeout} s")
+
+    def steer_body(self, task: str, n: int = 12, k: int = 3, seed: int = 0) -> dict:
+        obs, horizon, act = self.info["observation"], self.info["action"]["horizon"], self.info["action"]["dim"]
+        rng = np.random.default_rng(seed)
+        images = {cam: rng.integers(0, 256, obs["image_shape"], dtype=np.uint8).tolist() for cam in obs["cameras"]}
+        plans = rng.uniform(-1, 1, (n, horizon, act)).astype(np.float32)
+        return {"task": task, "observation": {"images": images, "proprio": [0.0] * obs["proprio_dim"]},
+                "plans": plans.tolist(), "k": k}
+
+    def close(self) -> None:
+        self.client.close()
+        self.server.should_exit = True
+        self.thread.join(30)
+
+
+@pytest.fixture(scope="session")
+def live_service():
+    import torch
+
+    from models.bundle import make_tiny_bundle
+
+    torch.set_num_threads(1)
+    tmp = Path(tempfile.mkdtemp(prefix="forewarn-deploy-"))
+    service = LiveService(make_tiny_bundle(tmp / "tiny", seed=0))
+    yield service
+    service.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _missing_browser(reason: str):
+    """No browser: a failure in CI (where .ci/run installs it), a skip on a developer's machine."""
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(f"CI=true but {reason}; install Debian's `chromium chromium-driver` (apt-get install -y "
+                    "chromium chromium-driver) and the selenium package", pytrace=False)
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def chromium(tmp_path_factory):
+    """A selenium Chrome driver on the system's chromium and chromedriver (never a downloaded browser)."""
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        _missing_browser("the selenium package is not installed")
+    binary = os.environ.get("CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    driver_path = os.environ.get("CHROMEDRIVER") or shutil.which("chromedriver")
+    if not binary or not driver_path:
+        _missing_browser(f"chromium ({binary or 'not found'}) or chromedriver ({driver_path or 'not found'}) is "
+                         "missing from PATH")
+    options = webdriver.ChromeOptions()
+    options.binary_location = binary
+    for flag in CHROMIUM_FLAGS:
+        options.add_argument(flag)
+    options.add_argument(f"--user-data-dir={tmp_path_factory.mktemp('chromium-profile')}")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=options)
+    yield driver
+    driver.quit()
