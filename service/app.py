@@ -26,6 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from . import __version__, info
 from .engine import Engine, Job
 from .errors import NotReady, Problem, ShuttingDown, error_item
+from .logging_setup import request_context
 from .metrics import Metrics
 from .schemas import (
     REQUEST_ID_PATTERN,
@@ -79,7 +80,8 @@ class RequestContext:
             await send(message)
 
         try:
-            await self.app(scope, receive, send_with_id)
+            with request_context(state["request_id"]):
+                await self.app(scope, receive, send_with_id)
         except Exception:
             log.exception("unhandled error on %s", scope.get("path"))
             if not status["started"]:
@@ -163,10 +165,13 @@ async def _model_call(request: Request, endpoint: str) -> Response:
     return _encoded(result, request, content_type)
 
 
+AUTH_DOC = {"security": [{"bearer": []}, {}]}  # the key is needed only when the server has one
+
+
 def _body_doc(model: type, description: str) -> dict:
     ref = {"$ref": f"#/components/schemas/{model.__name__}"}
-    return {"requestBody": {"required": True, "description": description,
-                            "content": {codec.JSON: {"schema": ref}, codec.MSGPACK: {"schema": ref}}}}
+    return {**AUTH_DOC, "requestBody": {"required": True, "description": description,
+                                        "content": {codec.JSON: {"schema": ref}, codec.MSGPACK: {"schema": ref}}}}
 
 
 def _responses(model: type | None, *codes: int) -> dict:
@@ -289,14 +294,14 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
         return Response(engine.metrics.prometheus(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/info", summary="bundle, observation and action spec, limits, versions",
-             responses=_responses(None, 401, 503))
+             responses=_responses(None, 401, 503), openapi_extra=AUTH_DOC)
     async def get_info(request: Request):
         _check_auth(request)
         _require_ready(engine)
         return _encoded(info.service_info(engine, settings, request.app.state.bridge), request)
 
     @app.get("/stats", summary="recent latencies per stage, queue, batches, latest steer decisions (JSON)",
-             responses=_responses(None, 401))
+             responses=_responses(None, 401), openapi_extra=AUTH_DOC)
     async def stats(request: Request):
         _check_auth(request)
         return JSONResponse(engine.metrics.snapshot())

@@ -144,6 +144,7 @@ class Client:
         self._live_lock = threading.Lock()
         self._declared: list = []
         self._prefix, self._server_id = prefix.strip("/"), server_id
+        self.counters = {"requests": 0, "retries": 0, "failovers": 0}  # what request() had to do
 
     @classmethod
     def zenoh(cls, connect: Sequence[str] = (), *, listen: Sequence[str] = (), mode: str = "peer",
@@ -209,7 +210,8 @@ class Client:
         start = self._preferred % len(live)
         return [_ZenohTarget(self._session, self._prefix, s, self.api_key) for s in live[start:] + live[:start]]
 
-    def _prefer_next(self) -> None:
+    def _fail_over(self) -> None:
+        self.counters["failovers"] += 1
         self._preferred += 1
         if self.transport == "http":
             self._preferred %= len(self._targets)
@@ -219,22 +221,24 @@ class Client:
         """One call with retries: 429 and 503 wait Retry-After (503 first tries another replica),
         transport errors move to the next replica; other errors raise at once."""
         last: Exception | None = None
+        self.counters["requests"] += 1
         for attempt in range(self.retries + 1):
+            if attempt:
+                self.counters["retries"] += 1
             candidates = self._candidates()
-            target = candidates[0]
             try:
-                return target.call(endpoint, body, self.timeout_s)
+                return candidates[0].call(endpoint, body, self.timeout_s)
             except ServerError as e:
                 if e.status not in RETRYABLE:
                     raise
                 last = e
                 if e.status == 503 and len(candidates) > 1:
-                    self._prefer_next()
+                    self._fail_over()
                     continue
                 wait = e.retry_after if e.retry_after is not None else self.backoff_s * 2 ** attempt
             except TransportError as e:
                 last = e
-                self._prefer_next()
+                self._fail_over()
                 if len(candidates) > 1:
                     continue
                 wait = self.backoff_s * 2 ** attempt

@@ -1,8 +1,10 @@
 """The wire codec shared by the service and the robot client.
 
 msgpack carries numpy arrays as openpi-style maps {"__ndarray__": true, "data": bytes, "dtype": "<f4",
-"shape": [...]}; JSON carries them as nested lists. Only plain numeric and bool dtypes cross the wire:
-object, structured and complex arrays are refused, so nothing is ever unpickled. Decoding errors carry
+"shape": [...]}, byte for byte as openpi's msgpack_numpy packs them (its keys are msgpack bin strings,
+b"__ndarray__"; maps with str keys are read too); JSON carries them as nested lists. Only plain numeric
+and bool dtypes cross the wire: object, structured and complex arrays are refused, so nothing is ever
+unpickled. Decoding errors carry
 the location of the offending field (`loc`), so the service can answer a 422 that names it.
 """
 
@@ -50,8 +52,8 @@ def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in WIRE_KINDS:
             raise TypeError(f"refusing to encode array of dtype {obj.dtype} (only bool/int/uint/float)")
-        arr = np.ascontiguousarray(obj)
-        return {"__ndarray__": True, "data": arr.tobytes(), "dtype": arr.dtype.str, "shape": list(arr.shape)}
+        arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
+        return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Path):
@@ -95,18 +97,30 @@ def _array_from_map(m: dict, loc: tuple) -> np.ndarray:
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 
+def _str_keys(obj: dict, loc: tuple) -> dict:
+    out = {}
+    for k, v in obj.items():
+        if isinstance(k, bytes):  # openpi packs its ndarray keys as bin strings
+            try:
+                k = k.decode()
+            except UnicodeDecodeError as e:
+                raise CodecError("map keys must be UTF-8 strings", loc) from e
+        if not isinstance(k, str):
+            raise CodecError(f"map keys must be strings, got {type(k).__name__}", loc)
+        if k in out:
+            raise CodecError(f"duplicate key {k!r}", (*loc, k))
+        out[k] = v
+    return out
+
+
 def _from_wire(obj: Any, loc: tuple) -> Any:
     if isinstance(obj, dict):
+        obj = _str_keys(obj, loc)
         if obj.get("__ndarray__") is True:
             return _array_from_map(obj, loc)
         if obj.get("__npgeneric__") is True:  # openpi encodes numpy scalars this way
             return obj.get("data")
-        out = {}
-        for k, v in obj.items():
-            if not isinstance(k, str):
-                raise CodecError(f"map keys must be strings, got {type(k).__name__}", loc)
-            out[k] = _from_wire(v, (*loc, k))
-        return out
+        return {k: _from_wire(v, (*loc, k)) for k, v in obj.items()}
     if isinstance(obj, list):
         return [_from_wire(v, (*loc, i)) for i, v in enumerate(obj)]
     if isinstance(obj, msgpack.ExtType | msgpack.Timestamp):

@@ -1,0 +1,205 @@
+"""The zenoh bridge with two (and more) real sessions on loopback: queryables, reply_err, pub/sub with
+newest-wins, liveliness tokens, stats, and client failover between replicas."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from forewarn_client import Client, ServerError, codec
+
+from service.zenoh_bridge import ZenohBridge, zenoh_config
+
+
+@pytest.fixture(scope="module")
+def zclient(server):
+    c = Client.zenoh([server.zenoh_endpoint], timeout_s=20)
+    assert c.wait_for_servers(1, 10) == ["replica-a"]
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def session(server):
+    s = zenoh.open(zenoh_config("peer", [], [server.zenoh_endpoint], False))
+    time.sleep(0.3)
+    yield s
+    s.close()
+
+
+def _get(session, key: str, payload: bytes | None, encoding: str = codec.MSGPACK):
+    kwargs = {"timeout": 20.0}
+    if payload is not None:
+        kwargs.update(payload=payload, encoding=zenoh.Encoding(encoding))
+    replies = list(session.get(key, **kwargs))
+    assert len(replies) == 1
+    return replies[0]
+
+
+def test_queryable_steer_matches_http(server, zclient, rng, make):
+    import httpx
+
+    body = make.steer(rng, n=10, k=3)
+    over_zenoh = zclient.steer(body["task"], body["observation"], body["plans"], k=3)
+    r = httpx.post(f"{server.url}/steer", content=codec.encode_msgpack({**body, "k": 3}),
+                   headers={"Content-Type": codec.MSGPACK, "Accept": codec.MSGPACK}, timeout=60)
+    over_http = codec.decode_msgpack(r.content)
+    assert over_zenoh["chosen"] == over_http["chosen"]
+    assert [c["narration"] for c in over_zenoh["candidates"]] == [c["narration"] for c in over_http["candidates"]]
+    np.testing.assert_array_equal(over_zenoh["plan"], over_http["plan"])
+
+
+def test_queryables_narrate_verify_info(zclient, rng, make, bundle):
+    plans, _ = make.plans(rng, n=3)
+    obs = make.observation(rng)
+    assert len(zclient.narrate(obs, plans)["narrations"]) == 3
+    assert len(zclient.verify("pick the cup", observation=obs, plans=plans)["results"]) == 3
+    assert len(zclient.verify("pick the cup", narrations=["it lifts the cup"])["results"]) == 1
+    assert zclient.info()["bundle"]["id"] == bundle.bundle_id
+
+
+def test_shared_any_key_and_json_payloads(session, rng, make):
+    body = make.steer(rng, n=6)
+    reply = _get(session, "forewarn/any/steer", codec.encode_json(body), codec.JSON)
+    assert reply.ok is not None and str(reply.ok.encoding).startswith(codec.JSON)
+    assert len(json.loads(reply.ok.payload.to_bytes())["candidates"]) == 4
+
+
+@pytest.mark.parametrize("payload, loc", [
+    (b"\xc1garbage", ["body"]),
+    (codec.encode_msgpack({"task": "t"}), ["body", "observation"]),
+    (b"", ["body"]),
+])
+def test_malformed_payloads_get_reply_err_and_the_bridge_keeps_serving(session, zclient, rng, make, payload, loc):
+    reply = _get(session, "forewarn/replica-a/steer", payload)
+    assert reply.ok is None and str(reply.err.encoding).startswith(codec.PROBLEM_JSON)
+    problem = json.loads(reply.err.payload.to_bytes())
+    assert problem["status"] == 422 and any(e["loc"][:len(loc)] == loc for e in problem["errors"])
+    body = make.steer(rng, n=4)
+    assert "chosen" in zclient.steer(body["task"], body["observation"], body["plans"])
+
+
+def test_client_raises_server_error_naming_the_field(zclient, rng, make):
+    body = make.steer(rng, n=4)
+    body["observation"]["images"]["side"] = body["observation"]["images"].pop("wrist")
+    with pytest.raises(ServerError) as err:
+        zclient.steer(body["task"], body["observation"], body["plans"])
+    assert err.value.status == 422
+    assert ["body", "observation", "images", "side"] in [e["loc"] for e in err.value.errors]
+
+
+def test_deadline_over_zenoh_gets_504(zclient, rng, make):
+    body = make.steer(rng, n=12)
+    with pytest.raises(ServerError) as err:
+        zclient.steer(body["task"], body["observation"], body["plans"], deadline_ms=1)
+    assert err.value.status == 504
+
+
+def _collect_results(client, robot):
+    results, errors, event = [], [], threading.Event()
+
+    def on_result(result, error):
+        (results if error is None else errors).append(result if error is None else error)
+        event.set()
+
+    client.on_steer_result(robot, on_result)
+    time.sleep(0.3)  # let the subscriber's declaration reach the server
+    return results, errors, event
+
+
+def test_pubsub_round_trip(zclient, rng, make):
+    results, errors, event = _collect_results(zclient, "arm-1")
+    body = make.steer(rng, n=6)
+    zclient.publish_steer("arm-1", body["task"], body["observation"], body["plans"], request_id="arm-1.0")
+    assert event.wait(20) and not errors
+    assert results[0]["request_id"] == "arm-1.0" and len(results[0]["candidates"]) == 4
+
+
+def test_pubsub_bad_request_publishes_a_problem(zclient, rng, make):
+    results, errors, event = _collect_results(zclient, "arm-2")
+    body = make.steer(rng, n=6)
+    zclient.publish_steer("arm-2", body["task"], body["observation"], body["plans"][:, :10])
+    assert event.wait(20) and not results
+    assert errors[0].status == 422 and ["body", "plans"] in [e["loc"] for e in errors[0].errors]
+
+
+def test_pubsub_newest_waiting_request_wins(server, zclient, rng, make):
+    results, errors, _ = _collect_results(zclient, "arm-3")
+    body = make.steer(rng, n=12)
+    superseded = lambda: server.engine.metrics.registry.get_sample_value("forewarn_superseded_total")  # noqa: E731
+    before = superseded()
+    for i in range(4):  # the first runs; 1 and 2 are replaced while they wait; 3 runs after the first
+        zclient.publish_steer("arm-3", body["task"], body["observation"], body["plans"], request_id=f"arm-3.{i}")
+    end = time.monotonic() + 20
+    while len(results) < 2 and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(0.5)  # nothing else may arrive
+    assert not errors
+    assert [r["request_id"] for r in results] == ["arm-3.0", "arm-3.3"]
+    assert superseded() - before == 2
+
+
+def test_periodic_stats_are_published(session):
+    got = threading.Event()
+    docs = []
+
+    def on_stats(sample):
+        docs.append(json.loads(sample.payload.to_bytes()))
+        got.set()
+
+    sub = session.declare_subscriber("forewarn/servers/*/stats", on_stats)
+    try:
+        assert got.wait(5)
+    finally:
+        sub.undeclare()
+    assert docs[0]["server_id"] == "replica-a" and "stages_ms" in docs[0] and "queue_depth" in docs[0]
+
+
+def test_api_key_over_zenoh(strict_server, rng, make):
+    body = make.steer(rng, n=4)
+    with Client.zenoh([strict_server.zenoh_endpoint], timeout_s=20, server_id="strict") as anonymous:
+        with pytest.raises(ServerError) as err:
+            anonymous.steer(body["task"], body["observation"], body["plans"])
+        assert err.value.status == 401
+    with Client.zenoh([strict_server.zenoh_endpoint], timeout_s=20, server_id="strict", api_key="s3cret") as keyed:
+        assert "chosen" in keyed.steer(body["task"], body["observation"], body["plans"])
+
+
+def test_liveliness_discovery_and_failover_between_replicas(server, rng, make, free_port):
+    """Two more replicas (bridges on their own sessions over the same engine) and a hung one (a live
+    token, nothing answering); the client connects to all, follows the tokens, and keeps getting
+    answers when a replica leaves in order or stops answering without notice."""
+    settings = server.app.state.settings
+    replicas, endpoints = [], []
+    for name in ("replica-b", "replica-c"):
+        endpoints.append(f"tcp/127.0.0.1:{free_port()}")
+        bridge = ZenohBridge(server.engine, settings.model_copy(update={"server_id": name,
+                                                                         "zenoh_listen": [endpoints[-1]]}))
+        bridge.start()
+        replicas.append(bridge)
+    endpoints.append(f"tcp/127.0.0.1:{free_port()}")
+    hung = zenoh.open(zenoh_config("peer", [endpoints[-1]], [], False))
+    body = make.steer(rng, n=6)
+    try:
+        with Client.zenoh(endpoints, timeout_s=3, retries=3, backoff_s=0.05) as client:
+            assert client.wait_for_servers(2, 10) == ["replica-b", "replica-c"]
+            assert "chosen" in client.steer(body["task"], body["observation"], body["plans"])
+            replicas[0].close()  # an orderly exit: its token goes away
+            end = time.monotonic() + 10
+            while client.live_servers() != ["replica-c"] and time.monotonic() < end:
+                time.sleep(0.05)
+            assert client.live_servers() == ["replica-c"]
+            assert "chosen" in client.steer(body["task"], body["observation"], body["plans"])
+            token = hung.liveliness().declare_token("forewarn/servers/replica-0-hung")  # sorts first
+            assert client.wait_for_servers(2, 10) == ["replica-0-hung", "replica-c"]
+            failovers = client.counters["failovers"]
+            assert "chosen" in client.steer(body["task"], body["observation"], body["plans"])
+            assert client.counters["failovers"] == failovers + 1
+            token.undeclare()
+    finally:
+        replicas[1].close()
+        hung.close()
