@@ -195,12 +195,14 @@ class Bundle:
         prompts = lm_spec.get("prompts") or {}
         verifier_spec = verifier or manifest["verifier"]
         chosen = _verifier_from_spec(verifier_spec, prompts)
+        prior = verifier_spec.get("position_prior")  # measured for that verifier; an override brings its own
         verifier_dir = path / lm_spec["verifier_adapter"] if lm_spec.get("verifier_adapter") else None
         if chosen == "verifier" and verifier_dir is None:
             raise BundleError(f"{path}: verifier.kind is 'verifier' but the bundle has no verifier adapter")
         lm = LatentLM.load(model, tokenizer, in_dim, path / lm_spec["adapter"], path / lm_spec["projector"]["file"],
                            verifier_dir if chosen == "verifier" else None, n_latents=lm_spec.get("n_latents", 16),
-                           prompts=prompts, verifier=chosen)
+                           prompts=prompts, verifier=chosen, calibration=verifier_spec.get("calibration", "cyclic"),
+                           position_prior=prior)
         if merge:
             lm.merge()
         return cls(path, manifest, world_model, lm)

@@ -27,7 +27,7 @@ _CATEGORY_RULES: dict[str, list[tuple[str, str]]] = {
     "cup": [
         ("knocked_over", r"knock|tips? it over|knocked down|lying on the table|onto its side"),
         ("tipped_in_grasp", r"swings sideways|hangs on its side|would spill|rotates in the fingers"),
-        ("dropped", r"slips out|loses it|drops to the table|falls back"),
+        ("dropped", r"slips out|\bloses it|drops to the table|falls back"),
         ("grasp_failed", r"misses|does not hold|comes up empty|fails to"),
         ("rim_lift", r"\brim\b|\blip\b|finger (goes )?inside|inner surface"),
         ("handle_lift", r"handle"),
@@ -35,7 +35,7 @@ _CATEGORY_RULES: dict[str, list[tuple[str, str]]] = {
     ],
     "fork_pick": [
         ("pick_failed", r"fails to pick|misses|comes up empty"),
-        ("tines_pick", r"\btines\b(?!.*not touched)(?! are not)"),
+        ("tines_pick", r"\b(by|on) (the |its )?(fork's )?(wide )?tines\b"),
         ("handle_pick", r"handle"),
     ],
     "fork_place": [
@@ -215,8 +215,59 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+# -------------------------------------------------------------------------------------- narration
+
+
+def narration_report(bundle_path: Path, data: Path, max_episodes: int, batch: int = 16) -> dict:
+    """GT accuracy of one bundle's narrations on its own held-out test episodes, from imagined latents
+    (what the service sees) and from posterior latents of the real frames (Oracle)."""
+    from models.bundle import Bundle
+    from models.data import dataset_info, load_episodes
+    from models.vqa import window_latents, windows
+
+    b = Bundle.load(bundle_path)
+    training = b.manifest.get("training") or {}
+    test_names = set((training.get("split") or {}).get("test") or [])
+    if not test_names:
+        raise ValueError(f"{bundle_path}: bundle.json has no training.split.test episodes")
+    task = (dataset_info(data).get("env_args") or {}).get("task") or training.get("task", "")
+    episodes = [e for e in load_episodes(data, list(b.world_model.cfg.cameras)) if e.name in test_names]
+    if not episodes:
+        raise ValueError(f"{data}: none of the bundle's test episodes are in this file (another dataset?)")
+    ws = windows(episodes[:max_episodes])
+    out = {"bundle": b.bundle_id, "trained_on": "oracle" if training.get("oracle") else "imagined",
+           "task": task, "windows": len(ws)}
+    for kind in ("imagined", "oracle"):
+        latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
+        texts = []
+        for i in range(0, len(ws), batch):
+            texts += b.lm.narrate(latents[i:i + batch])
+        predicted = [narration_category(task, w.phase, t) for w, t in zip(ws, texts, strict=True)]
+        hits = [p == w.category for p, w in zip(predicted, ws, strict=True)]
+        per_cat: dict[str, list[int]] = {}
+        for w, h in zip(ws, hits, strict=True):
+            per_cat.setdefault(w.category, []).append(h)
+        out[kind] = {"gt_accuracy": sum(hits) / len(hits),
+                     "per_category": {c: round(sum(v) / len(v), 3) for c, v in sorted(per_cat.items())},
+                     "examples": [{"true": w.narration, "predicted": t, "category": w.category, "matched": p}
+                                  for w, t, p in list(zip(ws, texts, predicted, strict=True))[:6]]}
+    return out
+
+
 def run_narration(args) -> dict:
-    raise NotImplementedError
+    reports = [narration_report(p, args.data, args.episodes) for p in args.bundle]
+    table = {}
+    for trained in ("imagined", "oracle"):
+        for kind in ("imagined", "oracle"):
+            accs = [r[kind]["gt_accuracy"] for r in reports if r["trained_on"] == trained]
+            if accs:
+                name = {"imagined": "FOREWARN", "oracle": "FOREWARN-Oracle"}[trained]
+                row = f"{name} (trained on {trained}, evaluated on {kind} latents)"
+                table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs)}
+    print(f"narration GT accuracy on {reports[0]['task']} ({reports[0]['windows']} test windows per bundle)")
+    for row, v in table.items():
+        print(f"  {row:70s} {v['mean']:.3f} +- {v['std']:.3f}  ({v['seeds']} seeds)")
+    return {"table": table, "bundles": reports}
 
 
 if __name__ == "__main__":

@@ -1,0 +1,181 @@
+"""`forewarn train-narrator`: train the projector + narrator LoRA on (latents -> narration) pairs of a
+dataset, with a frozen world model, and write a complete bundle.
+
+    forewarn train-narrator --data data/cup.hdf5 --world-model runs/wm --verifier runs/verifier/verifier_adapter \
+        --out bundles/cup
+
+The projector is trained fully, the LoRA adapter on top of the frozen backbone; validation loss after
+every epoch picks the best checkpoint (as the paper does). The verifier adapter (models.train_verifier)
+is copied into the bundle; without one the bundle's verifier is the zero-shot backbone."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from models.backbone import DEFAULT_BACKBONE, load_backbone
+from models.bundle import Bundle
+from models.data import DataFileError
+from models.latent_lm import LatentLM, LoraSettings
+from models.train_verifier import META_FILE
+from models.vqa import VQASet, build_vqa
+from models.world_model import WorldModel
+
+
+def _trainable_state(lm: LatentLM) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in lm.named_parameters() if v.requires_grad}
+
+
+@torch.no_grad()
+def validation_loss(lm: LatentLM, vqa: VQASet, batch: int) -> float:
+    lm.eval()
+    total, n = 0.0, 0
+    for i in range(0, len(vqa), batch):
+        lat, text = vqa.latents[i:i + batch], vqa.narrations[i:i + batch]
+        total += lm.narration_loss(lat, text).item() * len(text)
+        n += len(text)
+    lm.train()
+    return total / max(n, 1)
+
+
+def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
+    """Start the projector at the scale of the backbone's token embeddings, so the first steps do not
+    feed the LM soft tokens far larger (or smaller) than anything it has seen."""
+    with torch.no_grad():
+        emb_std = lm.model.get_input_embeddings().weight.float().std()
+        out_std = lm.project(latents[:256]).float().std()
+        lm.projector.weight.mul_(emb_std / out_std)
+        lm.projector.bias.zero_()
+
+
+def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
+          minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 4e-4, projector_lr: float = 1e-3,
+          oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None) -> dict:
+    t0 = time.time()
+    torch.manual_seed(seed)
+    wm = WorldModel.load(world_model, device)
+    wm.requires_grad_(False)
+    sets = build_vqa(data, wm, oracle=oracle, seed=seed)
+    train_set, val_set = sets["train"], sets["val"]
+    if len(train_set) == 0 or len(val_set) == 0:
+        raise DataFileError(f"{data}: too few episodes for a train/validation split")
+    prompts = None
+    if verifier is not None:
+        meta_path = Path(verifier) / META_FILE
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"--verifier {verifier}: {META_FILE} missing (train it with models.train_verifier)")
+        meta = json.loads(meta_path.read_text())
+        prompts = meta["prompts"]  # the verifier only answers well with the prompts it was trained on
+    model, tokenizer = load_backbone(backbone, device)
+    lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
+    _match_embedding_scale(lm, train_set.latents)
+    lora_params = [p for n, p in lm.model.named_parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW([{"params": lora_params, "lr": lr},
+                                   {"params": lm.projector.parameters(), "lr": projector_lr}], weight_decay=0.0)
+    base_lrs = [g["lr"] for g in optimizer.param_groups]
+    steps_per_epoch = (len(train_set) + batch - 1) // batch
+    deadline = t0 + minutes * 60
+    history = []
+    best = {"val_loss": validation_loss(lm, val_set, batch), "epoch": 0}
+    best_state = _trainable_state(lm)
+    print(f"{len(train_set)} train / {len(val_set)} val / {len(sets['test'])} test windows; "
+          f"initial val loss {best['val_loss']:.3f}", flush=True)
+    gen = torch.Generator().manual_seed(seed)
+    step, stopped = 0, "epochs"
+    lm.train()
+    try:
+        for epoch in range(1, epochs + 1):
+            order = torch.randperm(len(train_set), generator=gen).tolist()
+            bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch}/{epochs}", unit="step", dynamic_ncols=True)
+            losses = []
+            for i in bar:
+                frac = step / (epochs * steps_per_epoch)
+                for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
+                    g["lr"] = base * min(1.0, (step + 1) / 10) * (1 - 0.9 * frac)
+                idx = order[i:i + batch]
+                loss = lm.narration_loss(train_set.latents[idx], [train_set.narrations[j] for j in idx])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
+                optimizer.step()
+                step += 1
+                losses.append(loss.item())
+                bar.set_postfix(loss=f"{loss.item():.3f}")
+                if time.time() > deadline:
+                    stopped = "time budget"
+                    break
+            bar.close()
+            val = validation_loss(lm, val_set, batch)
+            history.append({"epoch": epoch, "steps": step, "train_loss": sum(losses) / len(losses), "val_loss": val,
+                            "seconds": round(time.time() - t0, 1)})
+            marker = ""
+            if val < best["val_loss"]:
+                best, best_state, marker = {"val_loss": val, "epoch": epoch}, _trainable_state(lm), " (best)"
+            print(f"epoch {epoch}: train loss {history[-1]['train_loss']:.3f}, val loss {val:.3f}{marker}", flush=True)
+            if stopped != "epochs":
+                break
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+        print("interrupted: writing the bundle with the best checkpoint so far", file=sys.stderr)
+    with torch.no_grad():
+        params = dict(lm.named_parameters())
+        for k, v in best_state.items():
+            params[k].copy_(v)
+    lm.eval()
+    verifier_spec = {"kind": "base", "calibration": "cyclic"}
+    if verifier is not None:
+        lm.model.load_adapter(str(verifier), adapter_name="verifier")
+        verifier_spec = {"kind": "verifier", "calibration": "cyclic", "position_prior": meta["position_prior"]}
+    info = {"data": str(data), "data_sha256": _sha256(data), "world_model": str(world_model), "oracle": oracle,
+            "seed": seed, "epochs_run": len(history), "steps": step, "stopped": stopped, "batch": batch, "lr": lr,
+            "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
+            "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
+    Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
+                 action_horizon=int(train_set.extra.get("horizon", 64)), verifier=verifier_spec, extra=info)
+    return info
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="robomimic-style HDF5 dataset with narrations")
+    p.add_argument("--world-model", type=Path, required=True, help="directory with world_model.safetensors/.json")
+    p.add_argument("--out", type=Path, required=True, help="bundle directory to write")
+    p.add_argument("--verifier", type=Path, help="verifier adapter directory (python -m models.train_verifier)")
+    p.add_argument("--backbone", default=DEFAULT_BACKBONE, help="built-in name or a local HF causal-LM directory")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--minutes", type=float, default=15.0, help="time budget; stops after the running epoch")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=4e-4, help="LoRA learning rate")
+    p.add_argument("--projector-lr", type=float, default=1e-3)
+    p.add_argument("--oracle", action="store_true", help="train on posterior latents of the real frames (ablation)")
+    p.add_argument("--name", help="bundle name (default: <task>-narrator)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
+                     args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name)
+    except (DataFileError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"best val loss {info['best']['val_loss']:.3f} at epoch {info['best']['epoch']}; wrote bundle {args.out}")
+    return 0

@@ -1,0 +1,149 @@
+"""VQA builder and `forewarn train-narrator` end to end on a small dataset file in the sim's format,
+with a tiny world model and the tiny random Llama backbone (mechanics, not quality)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from models import train_narrator
+from models.bundle import BACKBONE_DIR, Bundle
+from models.evaluate import narration_category
+from models.vqa import build_vqa, window_latents, windows
+from models.world_model import WorldModel, WorldModelConfig, downsample
+
+NARR = {"handle_lift": "The robot grasps the cup by the handle and lifts it about 7 cm; the cup stays upright.",
+        "rim_lift": "The robot grasps the cup by the rim with one finger inside the cup and lifts it about 6 cm.",
+        "knocked_over": "The gripper pushes against the cup and knocks it over onto its side."}
+
+
+def write_dataset(path, episodes=10, T=64, seed=0):
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"task": "cup", "cameras": ["front", "wrist"], "fps": 15,
+                                             "image_size": 64, "action_space": "ee_pos3_quat4_gripper1", "seed": 0})
+        for i in range(episodes):
+            cat = list(NARR)[i % 3]
+            g = data.create_group(f"demo_{i}")
+            for cam in ("front", "wrist"):
+                g.create_dataset(f"obs/{cam}_image", data=rng.integers(0, 255, (T, 64, 64, 3), dtype=np.uint8))
+            g.create_dataset("obs/state", data=rng.normal(size=(T, 8)).astype(np.float32))
+            g.create_dataset("actions", data=rng.normal(size=(T, 8)).astype(np.float32))
+            g.attrs["num_samples"] = T
+            g.attrs["behavior"] = cat
+            g.attrs["source"] = "rollout"
+            g.attrs["segments"] = json.dumps([{"start": 0, "end": T, "phase": "grasp", "mode": cat, "outcome": {},
+                                               "narration": NARR[cat], "category": cat}])
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("data") / "cup.hdf5")
+
+
+@pytest.fixture(scope="module")
+def world_model_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    return WorldModel(WorldModelConfig.preset("tiny")).save(tmp_path_factory.mktemp("wm"))
+
+
+def test_vqa_windows_use_imagined_or_posterior_latents_split_by_episode(dataset, world_model_dir):
+    wm = WorldModel.load(world_model_dir)
+    sets = build_vqa(dataset, wm, seed=0)
+    eps = [set(s.extra["episodes"]) for s in sets.values()]
+    assert sum(len(e) for e in eps) == 10 and not (eps[0] & eps[1] or eps[0] & eps[2] or eps[1] & eps[2])
+    assert all(len(s) > 0 for s in sets.values())
+    train = sets["train"]
+    assert train.latents.shape == (len(train), 16, wm.latent_dim)
+    # the first training window by hand: imagined = posterior of frame 0, then the prior along its actions
+    from models.data import load_episodes
+
+    ep = next(e for e in load_episodes(dataset) if e.name == train.episodes[0])
+    w = windows([ep])[0]
+    imagined = wm.imagine_plans({c: torch.from_numpy(ep.images[c][:1]) for c in ("front", "wrist")},
+                                torch.from_numpy(ep.proprio[:1]), torch.from_numpy(ep.actions[None]))
+    torch.testing.assert_close(train.latents[0], downsample(imagined, 16)[0])
+    oracle = window_latents(wm, [w], oracle=True, progress=False)[0]
+    assert (oracle - train.latents[0]).abs().max() > 1e-4  # posterior of real frames != open-loop prior
+    torch.testing.assert_close(oracle[0], train.latents[0][0])  # both start from the same posterior
+    assert train.narrations[0] == NARR[train.categories[0]]
+
+
+@pytest.fixture(scope="module")
+def trained_bundle(dataset, world_model_dir, tiny_bundle, tmp_path_factory):
+    parser = argparse.ArgumentParser()
+    train_narrator.add_arguments(parser)
+    out = tmp_path_factory.mktemp("trained") / "bundle"
+    args = parser.parse_args(["--data", str(dataset), "--world-model", str(world_model_dir), "--out", str(out),
+                              "--backbone", str(tiny_bundle / BACKBONE_DIR), "--epochs", "2", "--batch", "4",
+                              "--lr", "3e-3", "--projector-lr", "3e-3"])
+    assert train_narrator.run(args) == 0
+    return out
+
+
+def test_train_narrator_writes_a_bundle_that_loads_and_narrates(trained_bundle):
+    b = Bundle.load(trained_bundle, device="cpu")
+    training = b.manifest["training"]
+    assert training["epochs_run"] == 2 and len(training["history"]) == 2
+    assert training["best"]["val_loss"] <= min(h["val_loss"] for h in training["history"]) + 1e-9
+    assert training["history"][-1]["train_loss"] < 12.0  # learning, from ~ln(49152) = 10.8 at random
+    assert b.manifest["verifier"]["kind"] == "base" and b.manifest["lm"]["verifier_adapter"] is None
+    assert set(training["split"]["test"]).isdisjoint(training["split"]["train"])
+    text = b.lm.narrate(torch.randn(2, 16, b.world_model.latent_dim), max_new_tokens=6)
+    assert len(text) == 2 and all(isinstance(t, str) for t in text)
+
+
+def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path):
+    from models import evaluate
+
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    out = tmp_path / "narration.json"
+    args = parser.parse_args(["narration", "--bundle", str(trained_bundle), "--data", str(dataset),
+                              "--json", str(out)])
+    assert evaluate.run(args) == 0
+    result = json.loads(out.read_text())
+    report = result["bundles"][0]
+    test_eps = Bundle.read_manifest(trained_bundle)["training"]["split"]["test"]
+    assert report["windows"] == len(test_eps) and report["trained_on"] == "imagined"
+    for kind in ("imagined", "oracle"):
+        assert 0.0 <= report[kind]["gt_accuracy"] <= 1.0
+        assert {e["category"] for e in report[kind]["examples"]} <= set(NARR)
+    assert "FOREWARN (trained on imagined, evaluated on imagined latents)" in result["table"]
+
+
+def test_a_missing_dataset_is_reported_not_a_traceback(world_model_dir, tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    train_narrator.add_arguments(parser)
+    args = parser.parse_args(["--data", str(tmp_path / "nope.hdf5"), "--world-model", str(world_model_dir),
+                              "--out", str(tmp_path / "b")])
+    assert train_narrator.run(args) == 2
+    assert "nope.hdf5: no such file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("category", list(NARR))
+def test_category_matcher_names_the_category_of_each_narration(category):
+    assert narration_category("cup", "grasp", NARR[category]) == category
+
+
+def test_category_matcher_agrees_with_every_sim_narration_template():
+    """Every phrasing the simulator writes for a category maps back to that category."""
+    from sim.tasks import cup, fork
+
+    values = {"h": 7, "r": 4, "upright": "stays upright", "moved": " but is pushed aside", "part": "handle",
+              "where": "onto the table"}
+    pick = {"handle_pick", "tines_pick", "pick_failed"}
+    for task, table in (("cup", cup.NARRATIONS), ("fork", fork.NARRATIONS)):
+        for category, templates in table.items():
+            phase = "grasp" if task == "cup" else ("pick" if category in pick else "place")
+            for template in templates:
+                for part in ("handle", "rim") if "{part}" in template else ("handle",):
+                    text = template.format(**{**values, "part": part})
+                    assert narration_category(task, phase, text) == category, text
