@@ -145,6 +145,11 @@ class Client:
         self._declared: list = []
         self._prefix, self._server_id = prefix.strip("/"), server_id
         self.counters = {"requests": 0, "retries": 0, "failovers": 0}  # what request() had to do
+        self._count_lock = threading.Lock()
+
+    def _count(self, name: str) -> None:
+        with self._count_lock:
+            self.counters[name] += 1
 
     @classmethod
     def zenoh(cls, connect: Sequence[str] = (), *, listen: Sequence[str] = (), mode: str = "peer",
@@ -211,7 +216,7 @@ class Client:
         return [_ZenohTarget(self._session, self._prefix, s, self.api_key) for s in live[start:] + live[:start]]
 
     def _fail_over(self) -> None:
-        self.counters["failovers"] += 1
+        self._count("failovers")
         self._preferred += 1
         if self.transport == "http":
             self._preferred %= len(self._targets)
@@ -221,10 +226,10 @@ class Client:
         """One call with retries: 429 and 503 wait Retry-After (503 first tries another replica),
         transport errors move to the next replica; other errors raise at once."""
         last: Exception | None = None
-        self.counters["requests"] += 1
+        self._count("requests")
         for attempt in range(self.retries + 1):
             if attempt:
-                self.counters["retries"] += 1
+                self._count("retries")
             candidates = self._candidates()
             try:
                 return candidates[0].call(endpoint, body, self.timeout_s)

@@ -1,0 +1,780 @@
+openapi: 3.1.0
+info:
+  title: FOREWARN steering service
+  description: 'Run-time policy steering: aggregate plans, imagine them with a world model, narrate them
+    with a latent-aligned LM, choose and judge.'
+  version: 0.1.0
+paths:
+  /healthz:
+    get:
+      summary: 'liveness: the process answers'
+      operationId: healthz_healthz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+  /readyz:
+    get:
+      summary: 'readiness: 200 once the bundle is loaded and warmed up'
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        '503':
+          description: loading, failed or shutting down
+  /metrics:
+    get:
+      summary: Prometheus metrics
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Successful Response
+  /info:
+    get:
+      summary: bundle, observation and action spec, limits, versions
+      operationId: get_info_info_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        '401':
+          description: missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '503':
+          description: loading or shutting down; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+      security:
+      - bearer: []
+      - {}
+  /stats:
+    get:
+      summary: recent latencies per stage, queue, batches, latest steer decisions (JSON)
+      operationId: stats_stats_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        '401':
+          description: missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+      security:
+      - bearer: []
+      - {}
+  /dashboard:
+    get:
+      summary: live latency page
+      operationId: dashboard_dashboard_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/html:
+              schema:
+                type: string
+  /steer:
+    post:
+      summary: N plans -> K modes, imagined, narrated, chosen and judged
+      operationId: steer_steer_post
+      requestBody:
+        description: task, observation and N plans
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SteerRequest'
+          application/msgpack:
+            schema:
+              $ref: '#/components/schemas/SteerRequest'
+        required: true
+      responses:
+        '200':
+          description: OK
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SteerResponse'
+            application/msgpack:
+              schema:
+                $ref: '#/components/schemas/SteerResponse'
+        '401':
+          description: missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '413':
+          description: body or counts over the limits in /info
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '415':
+          description: unsupported content type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '422':
+          description: invalid request; errors name the fields
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '429':
+          description: queue full; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '503':
+          description: loading or shutting down; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '504':
+          description: deadline passed
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+      security:
+      - bearer: []
+      - {}
+  /narrate:
+    post:
+      summary: observation + M plans -> M narrations
+      operationId: narrate_narrate_post
+      requestBody:
+        description: observation and M plans
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/NarrateRequest'
+          application/msgpack:
+            schema:
+              $ref: '#/components/schemas/NarrateRequest'
+        required: true
+      responses:
+        '200':
+          description: OK
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/NarrateResponse'
+            application/msgpack:
+              schema:
+                $ref: '#/components/schemas/NarrateResponse'
+        '401':
+          description: missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '413':
+          description: body or counts over the limits in /info
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '415':
+          description: unsupported content type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '422':
+          description: invalid request; errors name the fields
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '429':
+          description: queue full; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '503':
+          description: loading or shutting down; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '504':
+          description: deadline passed
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+      security:
+      - bearer: []
+      - {}
+  /verify:
+    post:
+      summary: task + (observation + plans, or narrations) -> per plan ok, p_success
+      operationId: verify_verify_post
+      requestBody:
+        description: task and either observation + plans or narrations
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/VerifyRequest'
+          application/msgpack:
+            schema:
+              $ref: '#/components/schemas/VerifyRequest'
+        required: true
+      responses:
+        '200':
+          description: OK
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/VerifyResponse'
+            application/msgpack:
+              schema:
+                $ref: '#/components/schemas/VerifyResponse'
+        '401':
+          description: missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '413':
+          description: body or counts over the limits in /info
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '415':
+          description: unsupported content type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '422':
+          description: invalid request; errors name the fields
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '429':
+          description: queue full; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '503':
+          description: loading or shutting down; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+        '504':
+          description: deadline passed
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDoc'
+      security:
+      - bearer: []
+      - {}
+components:
+  schemas:
+    Observation:
+      additionalProperties: false
+      properties:
+        images:
+          additionalProperties:
+            description: image [H,W,3] uint8 RGB
+            items:
+              items:
+                items:
+                  maximum: 255
+                  minimum: 0
+                  type: integer
+                type: array
+              type: array
+            type: array
+          description: camera name -> [H,W,3] uint8 image
+          title: Images
+          type: object
+        proprio:
+          description: proprio [D], float32, robot units
+          items:
+            type: number
+          title: Proprio
+          type: array
+      required:
+      - images
+      - proprio
+      title: Observation
+      type: object
+    ReturnFlags:
+      additionalProperties: false
+      properties:
+        plans:
+          default: true
+          description: include each candidate's plan
+          title: Plans
+          type: boolean
+        latents:
+          default: false
+          description: include each candidate's latent states [16, D]
+          title: Latents
+          type: boolean
+      title: ReturnFlags
+      type: object
+    SteerRequest:
+      additionalProperties: false
+      properties:
+        deadline_ms:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: answer within this many ms or get 504
+          title: Deadline Ms
+        request_id:
+          anyOf:
+          - pattern: ^[A-Za-z0-9_.:\-]{1,128}$
+            type: string
+          - type: 'null'
+          default: null
+          description: echoed back (over HTTP the X-Request-Id header wins)
+          title: Request Id
+        task:
+          description: the task description the plan must fulfil
+          minLength: 1
+          title: Task
+          type: string
+        observation:
+          $ref: '#/components/schemas/Observation'
+        plans:
+          description: plans [N,T,A], float32, the robot's action space
+          items:
+            items:
+              items:
+                type: number
+              type: array
+            type: array
+          title: Plans
+          type: array
+        k:
+          anyOf:
+          - minimum: 1
+            type: integer
+          - type: 'null'
+          default: null
+          description: number of modes (default in /info)
+          title: K
+        return:
+          $ref: '#/components/schemas/ReturnFlags'
+      required:
+      - task
+      - observation
+      - plans
+      title: SteerRequest
+      type: object
+    NarrateRequest:
+      additionalProperties: false
+      properties:
+        deadline_ms:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: answer within this many ms or get 504
+          title: Deadline Ms
+        request_id:
+          anyOf:
+          - pattern: ^[A-Za-z0-9_.:\-]{1,128}$
+            type: string
+          - type: 'null'
+          default: null
+          description: echoed back (over HTTP the X-Request-Id header wins)
+          title: Request Id
+        observation:
+          $ref: '#/components/schemas/Observation'
+        plans:
+          description: plans [N,T,A], float32, the robot's action space
+          items:
+            items:
+              items:
+                type: number
+              type: array
+            type: array
+          title: Plans
+          type: array
+        return:
+          $ref: '#/components/schemas/ReturnFlags'
+      required:
+      - observation
+      - plans
+      title: NarrateRequest
+      type: object
+    VerifyRequest:
+      additionalProperties: false
+      properties:
+        deadline_ms:
+          anyOf:
+          - exclusiveMinimum: 0
+            type: number
+          - type: 'null'
+          default: null
+          description: answer within this many ms or get 504
+          title: Deadline Ms
+        request_id:
+          anyOf:
+          - pattern: ^[A-Za-z0-9_.:\-]{1,128}$
+            type: string
+          - type: 'null'
+          default: null
+          description: echoed back (over HTTP the X-Request-Id header wins)
+          title: Request Id
+        task:
+          description: the task description the plan must fulfil
+          minLength: 1
+          title: Task
+          type: string
+        observation:
+          anyOf:
+          - $ref: '#/components/schemas/Observation'
+          - type: 'null'
+          default: null
+        plans:
+          anyOf:
+          - description: plans [N,T,A], float32, the robot's action space
+            items:
+              items:
+                items:
+                  type: number
+                type: array
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          title: Plans
+        narrations:
+          anyOf:
+          - items:
+              type: string
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          description: judge these instead of imagining plans
+          title: Narrations
+      required:
+      - task
+      title: VerifyRequest
+      type: object
+    BatchInfo:
+      properties:
+        size:
+          description: requests in the batch this one ran in
+          title: Size
+          type: integer
+        candidates:
+          description: plans imagined and narrated in that batch
+          title: Candidates
+          type: integer
+      required:
+      - size
+      - candidates
+      title: BatchInfo
+      type: object
+    Candidate:
+      properties:
+        plan:
+          anyOf:
+          - description: '[T,A] float32'
+            items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          title: Plan
+        members:
+          description: indices of the input plans in this mode
+          items:
+            type: integer
+          title: Members
+          type: array
+        narration:
+          title: Narration
+          type: string
+        score:
+          description: the verifier's choice probability
+          title: Score
+          type: number
+        p_success:
+          description: the failure monitor's probability that this plan fulfils the task
+          title: P Success
+          type: number
+        ok:
+          description: p_success >= abstain_threshold
+          title: Ok
+          type: boolean
+        latents:
+          anyOf:
+          - description: '[n_states, D] float32'
+            items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          title: Latents
+      required:
+      - members
+      - narration
+      - score
+      - p_success
+      - ok
+      title: Candidate
+      type: object
+    Timings:
+      properties:
+        queue:
+          title: Queue
+          type: number
+        aggregate:
+          default: 0.0
+          title: Aggregate
+          type: number
+        world_model:
+          default: 0.0
+          title: World Model
+          type: number
+        narrate:
+          default: 0.0
+          title: Narrate
+          type: number
+        verify:
+          default: 0.0
+          title: Verify
+          type: number
+        total:
+          title: Total
+          type: number
+      required:
+      - queue
+      - total
+      title: Timings
+      type: object
+    SteerResponse:
+      properties:
+        request_id:
+          title: Request Id
+          type: string
+        chosen:
+          description: index into candidates of the plan to execute (best even when abstaining)
+          title: Chosen
+          type: integer
+        plan:
+          description: '[T,A] float32'
+          items:
+            items:
+              type: number
+            type: array
+          title: Plan
+          type: array
+        candidates:
+          items:
+            $ref: '#/components/schemas/Candidate'
+          title: Candidates
+          type: array
+        abstain:
+          description: 'no candidate is judged acceptable: the robot should not execute'
+          title: Abstain
+          type: boolean
+        threshold:
+          title: Threshold
+          type: number
+        timings_ms:
+          $ref: '#/components/schemas/Timings'
+        batch:
+          $ref: '#/components/schemas/BatchInfo'
+        bundle:
+          title: Bundle
+          type: string
+      required:
+      - request_id
+      - chosen
+      - plan
+      - candidates
+      - abstain
+      - threshold
+      - timings_ms
+      - batch
+      - bundle
+      title: SteerResponse
+      type: object
+    NarrateResponse:
+      properties:
+        request_id:
+          title: Request Id
+          type: string
+        narrations:
+          items:
+            type: string
+          title: Narrations
+          type: array
+        latents:
+          anyOf:
+          - items:
+              description: '[n_states, D] float32'
+              items:
+                items:
+                  type: number
+                type: array
+              type: array
+            type: array
+          - type: 'null'
+          default: null
+          title: Latents
+        timings_ms:
+          $ref: '#/components/schemas/Timings'
+        batch:
+          $ref: '#/components/schemas/BatchInfo'
+        bundle:
+          title: Bundle
+          type: string
+      required:
+      - request_id
+      - narrations
+      - timings_ms
+      - batch
+      - bundle
+      title: NarrateResponse
+      type: object
+    VerifyResult:
+      properties:
+        ok:
+          title: Ok
+          type: boolean
+        p_success:
+          title: P Success
+          type: number
+        narration:
+          title: Narration
+          type: string
+      required:
+      - ok
+      - p_success
+      - narration
+      title: VerifyResult
+      type: object
+    VerifyResponse:
+      properties:
+        request_id:
+          title: Request Id
+          type: string
+        results:
+          items:
+            $ref: '#/components/schemas/VerifyResult'
+          title: Results
+          type: array
+        threshold:
+          title: Threshold
+          type: number
+        timings_ms:
+          $ref: '#/components/schemas/Timings'
+        batch:
+          $ref: '#/components/schemas/BatchInfo'
+        bundle:
+          title: Bundle
+          type: string
+      required:
+      - request_id
+      - results
+      - threshold
+      - timings_ms
+      - batch
+      - bundle
+      title: VerifyResponse
+      type: object
+    ErrorItem:
+      properties:
+        loc:
+          items:
+            anyOf:
+            - type: string
+            - type: integer
+          title: Loc
+          type: array
+        msg:
+          title: Msg
+          type: string
+      required:
+      - loc
+      - msg
+      title: ErrorItem
+      type: object
+    ProblemDoc:
+      properties:
+        type:
+          title: Type
+          type: string
+        title:
+          title: Title
+          type: string
+        status:
+          title: Status
+          type: integer
+        detail:
+          title: Detail
+          type: string
+        errors:
+          default: []
+          items:
+            $ref: '#/components/schemas/ErrorItem'
+          title: Errors
+          type: array
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Instance
+        request_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Request Id
+      required:
+      - type
+      - title
+      - status
+      - detail
+      title: ProblemDoc
+      type: object
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+      description: only when the server has an API key

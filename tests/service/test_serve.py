@@ -1,0 +1,118 @@
+"""`forewarn serve` as a real process (signals, graceful shutdown, logs), draining in process, and the
+OpenAPI document (`forewarn openapi`) against the checked-in openapi.yaml."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from forewarn_client import codec
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _env() -> dict:
+    paths = [str(REPO), str(REPO / "clients" / "python"), os.environ.get("PYTHONPATH", "")]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in paths if p), "HF_HUB_OFFLINE": "1"}
+
+
+def test_openapi_yaml_matches_the_app():
+    from service.openapi_cmd import render
+
+    assert (REPO / "openapi.yaml").read_text() == render(), "openapi.yaml drifted: run `make openapi`"
+
+
+def test_openapi_documents_every_endpoint_both_encodings_and_problems():
+    import yaml
+
+    doc = yaml.safe_load((REPO / "openapi.yaml").read_text())
+    assert {"/healthz", "/readyz", "/metrics", "/info", "/stats", "/dashboard", "/steer", "/narrate",
+            "/verify"} <= set(doc["paths"])
+    for path in ("/steer", "/narrate", "/verify"):
+        op = doc["paths"][path]["post"]
+        assert set(op["requestBody"]["content"]) == {codec.JSON, codec.MSGPACK}
+        assert set(op["responses"]["200"]["content"]) == {codec.JSON, codec.MSGPACK}
+        for code in ("401", "413", "422", "429", "503", "504"):
+            assert codec.PROBLEM_JSON in op["responses"][code]["content"]
+    plans = doc["components"]["schemas"]["SteerRequest"]["properties"]["plans"]
+    assert plans["items"]["items"]["items"]["type"] == "number"
+
+
+def test_draining_server_answers_503_and_finishes_in_flight_work(make_server, rng, make):
+    srv = make_server(server_id="draining")
+    body = codec.encode_msgpack(make.steer(rng, n=24, k=6))
+    headers = {"Content-Type": codec.MSGPACK}
+    in_flight: list[httpx.Response] = []
+    t = threading.Thread(target=lambda: in_flight.append(httpx.post(f"{srv.url}/steer", content=body,
+                                                                    headers=headers, timeout=60)))
+    t.start()
+    end = time.monotonic() + 10
+    while srv.engine.queue_depth() == 0 and srv.engine.metrics.snapshot()["inflight"] == 0 \
+            and time.monotonic() < end:
+        time.sleep(0.002)
+    srv.engine.begin_shutdown()
+    refused = httpx.post(f"{srv.url}/steer", content=body, headers=headers, timeout=60)
+    assert refused.status_code == 503 and refused.json()["type"].endswith("shutting-down")
+    assert int(refused.headers["retry-after"]) >= 1
+    ready = httpx.get(f"{srv.url}/readyz")
+    assert ready.status_code == 503 and ready.json()["state"] == "draining"
+    t.join(60)
+    assert in_flight[0].status_code == 200
+
+
+def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free_port):
+    port, zport = free_port(), free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle.path), "--host", "127.0.0.1",
+         "--port", str(port), "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--no-multicast", "--torch-threads", "1",
+         "--server-id", "proc-1"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 90
+        while time.monotonic() < end:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                assert proc.poll() is None, proc.communicate()[1][-2000:]
+            time.sleep(0.1)
+        info = httpx.get(f"{url}/info").json()
+        assert info["server_id"] == "proc-1" and info["zenoh"]["state"] == "open"
+        synth = __import__("forewarn_client.cli", fromlist=["synth_requests"]).synth_requests(info, 1, 24, "t", 0)
+        body = codec.encode_msgpack(synth[0])
+        answers: list[httpx.Response] = []
+        t = threading.Thread(target=lambda: answers.append(httpx.post(
+            f"{url}/steer", content=body, headers={"Content-Type": codec.MSGPACK}, timeout=60)))
+        t.start()
+        end = time.monotonic() + 30
+        while time.monotonic() < end:  # the signal comes while the engine holds the request
+            stats = httpx.get(f"{url}/stats").json()
+            if stats["inflight"] or stats["queue_depth"] or answers:
+                break
+        proc.send_signal(signal.SIGTERM)
+        t.join(60)
+        assert answers and answers[0].status_code == 200  # in-flight work finished
+        # uvicorn re-raises the signal once it has shut down, so the exit status is "terminated by SIGTERM"
+        assert proc.wait(60) in (0, -signal.SIGTERM)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    _, stderr = proc.communicate()
+    records = [json.loads(line) for line in stderr.splitlines() if line.startswith("{")]
+    assert any(r.get("logger") == "forewarn.engine" and "warm-up" in r["msg"] for r in records)
+
+
+@pytest.mark.parametrize("args, message", [(["--bundle", "/nonexistent/bundle"], "no bundle at"),
+                                           (["--server-id", "a/b"], "server_id")])
+def test_serve_refuses_a_missing_bundle_or_bad_settings(args, message, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--no-zenoh", *args], cwd=REPO, env=_env(),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and message in proc.stderr
