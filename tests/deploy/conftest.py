@@ -29,17 +29,17 @@ def free_port() -> int:
 
 
 class LiveService:
-    """uvicorn serving service.app.create_app in a thread; `client` talks to it over real HTTP."""
+    """uvicorn serving service.app.create_app(settings) on settings.port in a thread; `client` talks to it
+    over real HTTP."""
 
-    def __init__(self, bundle_dir: Path):
+    def __init__(self, settings):
         import uvicorn
 
         from service.app import create_app
-        from service.settings import Settings
 
-        self.port = free_port()
+        self.settings, self.port = settings, settings.port
         self.url = f"http://127.0.0.1:{self.port}"
-        self.app = create_app(Settings(bundle=bundle_dir, zenoh=False, torch_threads=1, batch_window_ms=20))
+        self.app = create_app(settings)
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, name="uvicorn-deploy-tests", daemon=True)
         self.thread.start()
@@ -73,17 +73,56 @@ class LiveService:
 
 
 @pytest.fixture(scope="session")
-def live_service():
+def tiny_bundle():
     import torch
 
     from models.bundle import make_tiny_bundle
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="forewarn-deploy-"))
-    service = LiveService(make_tiny_bundle(tmp / "tiny", seed=0))
+    yield make_tiny_bundle(tmp / "tiny", seed=0)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def pick_port():
+    """pick_port() -> a loopback TCP port that nothing listens on right now."""
+    return free_port
+
+
+@pytest.fixture(scope="session")
+def start_service(tiny_bundle):
+    """start_service(**settings) -> a LiveService on the tiny bundle and a free port (FOREWARN_* variables
+    of the environment apply, as in a container); close() it when done."""
+    from service.settings import Settings
+
+    def start(**overrides) -> LiveService:
+        return LiveService(Settings(**{"bundle": tiny_bundle, "port": free_port(), "torch_threads": 1, **overrides}))
+
+    return start
+
+
+@pytest.fixture(scope="session")
+def live_service(start_service):
+    service = start_service(zenoh=False, batch_window_ms=20)
     yield service
     service.close()
-    shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def exported_metrics(live_service):
+    """The metric families the running app exports on /metrics, after one request of each model endpoint
+    and one refused (deadline) request, so that every labelled metric has samples."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    c = live_service.client
+    body = live_service.steer_body("pick up the cup by the handle", n=8, k=2)
+    assert c.post("/steer", json=body).status_code == 200
+    assert c.post("/narrate", json={k: body[k] for k in ("observation", "plans")}).status_code == 200
+    verify = {"task": body["task"], "narrations": ["lifts the cup by the handle", "knocks the cup over"]}
+    assert c.post("/verify", json=verify).status_code == 200
+    assert c.post("/steer", json={**body, "deadline_ms": 1}).status_code == 504
+    return {f.name: f for f in text_string_to_metric_families(c.get("/metrics").text)}
 
 
 def _missing_browser(reason: str):
