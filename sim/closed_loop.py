@@ -36,28 +36,24 @@ class BaseChooser:
 
 
 class OracleChooser:
-    """Tries candidates in random order from a snapshot; takes the first the spec accepts, else the first
-    it cannot yet reject (a later phase decides), else a random one."""
+    """Tries candidates in random order from a snapshot and takes the first the spec does not reject:
+    accepted, or in an early phase not yet decidable (Fork's pick, before the place exists). When the
+    spec rejects every candidate, a random one."""
 
     name = "oracle"
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:
         snap = env.snapshot()
-        fallback, tried = None, 0
         order = rng.permutation(len(plans))
         try:
-            for i in order:
-                tried += 1
+            for tried, i in enumerate(order, 1):
                 verdict = spec.evaluate(env.execute(plans[i], phase).outcome)
                 env.restore(snap)
-                if verdict:
-                    return Choice(plans[i], int(i), {"simulated": tried, "verdict": True})
-                if verdict is None and fallback is None:
-                    fallback = int(i)
+                if verdict is not False:
+                    return Choice(plans[i], int(i), {"simulated": tried, "verdict": verdict})
         finally:
             env.restore(snap)
-        i = fallback if fallback is not None else int(order[0])
-        return Choice(plans[i], i, {"simulated": tried, "verdict": None if fallback is not None else False})
+        return Choice(plans[order[0]], int(order[0]), {"simulated": len(plans), "verdict": False})
 
 
 class ServiceChooser:
@@ -65,16 +61,19 @@ class ServiceChooser:
     zenoh[:ENDPOINT] for the zenoh frontend. The client is imported only when used."""
 
     def __init__(self, target: str, k: int = 6, deadline_ms: float | None = None):
-        from forewarn_client import Client
-
+        is_http = target.startswith(("http://", "https://"))
+        if not is_http and not (target == "zenoh" or target.startswith("zenoh:")):
+            raise ValueError(f"steer: expected base, oracle, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
+        try:
+            from forewarn_client import Client
+        except ImportError:
+            raise ValueError("steer: a service needs forewarn_client (pip install -e clients/python)") from None
         self.name = target
-        if target.startswith(("http://", "https://")):
+        if is_http:
             self.client = Client(target)
-        elif target == "zenoh" or target.startswith("zenoh:"):
+        else:
             endpoint = target.partition(":")[2]
             self.client = Client.zenoh(connect=[endpoint]) if endpoint else Client.zenoh()
-        else:
-            raise ValueError(f"steer: expected base, oracle, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
         self.k, self.deadline_ms = k, deadline_ms
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:

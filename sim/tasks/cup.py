@@ -99,7 +99,7 @@ class CupTask(Task):
     phases = ("grasp",)
     modes = {"grasp": ("handle", "rim", "knock")}
     # favours the modes that fail "serve the cup of water" (rim, knock): base success ~0.2 on it
-    default_weights = {"grasp": {"handle": 0.25, "rim": 0.5, "knock": 0.25}}
+    default_weights = {"grasp": {"handle": 0.2, "rim": 0.5, "knock": 0.3}}
     intended = {"grasp": {"handle": ("handle_lift",), "rim": ("rim_lift",), "knock": ("knocked_over",)}}
     demo_modes = (("handle",), ("rim",))  # the paper: 50 handle + 50 rim demonstrations
     fields = FIELDS
