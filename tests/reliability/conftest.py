@@ -1,0 +1,122 @@
+"""Reliability and security tests run against real `forewarn serve` processes on loopback (so that a
+replica can be killed, restarted on its ports and have its memory read), over one tiny random bundle.
+
+Servers: `server` (API key, zenoh on a loopback port, a small queue and 2 s read timeout) for the
+fuzzing, corpus, load and security tests; `fleet` (two zenoh replicas, and one server whose zenoh
+router is unreachable) for the fault tests."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path[:0] = [p for p in (str(REPO), str(REPO / "clients" / "python")) if p not in sys.path]
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from bench.load import ServerProcess, free_port, request_bodies  # noqa: E402
+
+API_KEY = "rel-key-0123456789"
+AUTH = {"Authorization": f"Bearer {API_KEY}"}
+# small limits so that the corpus can go over them cheaply; a short read timeout for stalled clients
+SERVER_SETTINGS = {"api_key": API_KEY, "max_plans": 32, "max_k": 8, "max_task_chars": 300, "max_narrations": 8,
+                   "max_body_bytes": 2_000_000, "default_k": 4, "narration_tokens": 8, "queue_size": 8,
+                   "max_batch": 4, "read_timeout_s": 2.0, "stats_interval_s": 0.5}
+
+
+def zenoh_session(connect: list[str], extra: dict | None = None):
+    """A zenoh peer with multicast scouting off that connects only to `connect`."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    for key, value in {"mode": "peer", "scouting/multicast/enabled": False, "connect/endpoints": connect,
+                       **(extra or {})}.items():
+        cfg.insert_json5(key, json.dumps(value))
+    return zenoh.open(cfg)
+
+
+@pytest.fixture(scope="session")
+def bundle_dir(tmp_path_factory) -> Path:
+    from models.bundle import make_tiny_bundle
+
+    return make_tiny_bundle(tmp_path_factory.mktemp("reliability") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def logs(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("server-logs")
+
+
+@pytest.fixture(scope="session")
+def server(bundle_dir, logs):
+    srv = ServerProcess(bundle_dir, server_id="rel-main", zenoh=True, settings=SERVER_SETTINGS, log_dir=logs)
+    srv.start().wait_ready()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="session")
+def info(server) -> dict:
+    import httpx
+
+    return httpx.get(f"{server.url}/info", headers=AUTH, timeout=10).json()
+
+
+@pytest.fixture(scope="session")
+def bodies(info) -> dict[str, dict]:
+    """Well-formed request bodies (numpy arrays inside) per model endpoint, shaped by /info."""
+    return request_bodies(info)
+
+
+@pytest.fixture(scope="session")
+def zsession(server):
+    """A raw zenoh peer connected to the main server, for queries with hand-made payloads."""
+    session = zenoh_session([server.zenoh_endpoint])
+    end = time.monotonic() + 10
+    while not list(session.info.peers_zid()) and time.monotonic() < end:
+        time.sleep(0.05)
+    yield session
+    session.close()
+
+
+@pytest.fixture(scope="session")
+def tls_certs(tmp_path_factory) -> Path:
+    """Two throw-away CAs ("ca", "rogue-ca") and a certificate for 127.0.0.1/localhost signed by each
+    ("router" by ca, "rogue" by rogue-ca), made with the openssl CLI (OpenSSL 3: -CA signs in one step)."""
+    import subprocess
+
+    d = tmp_path_factory.mktemp("tls")
+    key = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-days", "2"]
+    for name, signer in (("ca", None), ("rogue-ca", None), ("router", "ca"), ("rogue", "rogue-ca")):
+        sign = ["-CA", f"{signer}.pem", "-CAkey", f"{signer}.key",
+                "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"] if signer else []
+        subprocess.run(["openssl", "req", "-x509", *key, "-keyout", f"{name}.key", "-out", f"{name}.pem",
+                        "-subj", f"/CN={name}", *sign], cwd=d, check=True, capture_output=True, timeout=30)
+    return d
+
+
+@pytest.fixture(scope="session")
+def fleet(bundle_dir, logs):
+    """Started together, so that their start-up overlaps: replicas "rel-a" and "rel-b" on zenoh, and
+    "rel-lonely" in zenoh client mode towards a router that nobody runs."""
+    base = {k: SERVER_SETTINGS[k] for k in ("default_k", "narration_tokens", "max_plans")}
+    servers = {
+        "a": ServerProcess(bundle_dir, server_id="rel-a", zenoh=True, settings=base, log_dir=logs),
+        "b": ServerProcess(bundle_dir, server_id="rel-b", zenoh=True, settings=base, log_dir=logs),
+        "lonely": ServerProcess(bundle_dir, server_id="rel-lonely", zenoh=True, zenoh_mode="client",
+                                zenoh_connect=(f"tcp/127.0.0.1:{free_port()}",), settings=base, log_dir=logs),
+    }
+    for s in servers.values():
+        s.start()
+    try:
+        for s in servers.values():
+            s.wait_ready()
+        yield servers
+    finally:
+        for s in servers.values():
+            s.stop()
