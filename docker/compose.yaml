@@ -24,7 +24,7 @@ services:
     deploy:
       replicas: 2
       resources:
-        limits: {cpus: "2", memory: 6g}
+        limits: {cpus: "2", memory: 4g}
     environment:
       FOREWARN_BUNDLE: ${FOREWARN_BUNDLE:-/app/bundles/cup}
       FOREWARN_PORT: "8000"
