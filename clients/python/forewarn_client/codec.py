@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -65,13 +66,33 @@ def encode_msgpack(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
 
 
+class _Duplicated(dict):
+    """A decoded map in which `key` came more than once; refused where its full path is known."""
+
+    key: Any = None
+
+
 def _no_duplicates(pairs: list[tuple[Any, Any]]) -> dict:
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise CodecError(f"duplicate key {k!r}", (str(k),))
-        out[k] = v
+    out = dict(pairs)
+    if len(out) < len(pairs):
+        out, seen = _Duplicated(out), set()
+        for k, _ in pairs:
+            if k in seen:
+                out.key = k
+                break
+            seen.add(k)
     return out
+
+
+def _text(s: str, loc: tuple, what: str = "text") -> str:
+    """Invalid UTF-8 (decoded with surrogateescape) and escaped lone surrogates both show up as lone
+    surrogates: refuse them here, where the field is known, before they reach a tokenizer."""
+    if not s.isascii():
+        try:
+            s.encode()
+        except UnicodeEncodeError:
+            raise CodecError(f"{what} is not valid UTF-8", loc) from None
+    return s
 
 
 def _array_from_map(m: dict, loc: tuple) -> np.ndarray:
@@ -85,7 +106,7 @@ def _array_from_map(m: dict, loc: tuple) -> np.ndarray:
         raise CodecError("ndarray 'dtype' must be a string such as '<f4'", loc)
     try:
         dt = np.dtype(dtype)
-    except TypeError as e:
+    except (TypeError, ValueError) as e:
         raise CodecError(f"unknown dtype {dtype!r}", loc) from e
     if dt.kind not in WIRE_KINDS or dt.fields is not None or dt.subdtype is not None:
         raise CodecError(f"dtype {dtype!r} is not allowed (only bool/int/uint/float)", loc)
@@ -94,7 +115,10 @@ def _array_from_map(m: dict, loc: tuple) -> np.ndarray:
     expected = math.prod(shape) * dt.itemsize
     if expected != len(data):
         raise CodecError(f"ndarray shape {list(shape)} x {dt.str} needs {expected} bytes, got {len(data)}", loc)
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    except ValueError as e:  # e.g. more dimensions than numpy supports
+        raise CodecError(f"ndarray shape {list(shape)}: {e}", loc) from e
 
 
 def _str_keys(obj: dict, loc: tuple) -> dict:
@@ -107,6 +131,7 @@ def _str_keys(obj: dict, loc: tuple) -> dict:
                 raise CodecError("map keys must be UTF-8 strings", loc) from e
         if not isinstance(k, str):
             raise CodecError(f"map keys must be strings, got {type(k).__name__}", loc)
+        _text(k, loc, "a map key")
         if k in out:
             raise CodecError(f"duplicate key {k!r}", (*loc, k))
         out[k] = v
@@ -115,6 +140,8 @@ def _str_keys(obj: dict, loc: tuple) -> dict:
 
 def _from_wire(obj: Any, loc: tuple) -> Any:
     if isinstance(obj, dict):
+        if isinstance(obj, _Duplicated):
+            raise CodecError(f"duplicate key {obj.key!r}", (*loc, str(obj.key)))
         obj = _str_keys(obj, loc)
         if obj.get("__ndarray__") is True:
             return _array_from_map(obj, loc)
@@ -123,6 +150,8 @@ def _from_wire(obj: Any, loc: tuple) -> Any:
         return {k: _from_wire(v, (*loc, k)) for k, v in obj.items()}
     if isinstance(obj, list):
         return [_from_wire(v, (*loc, i)) for i, v in enumerate(obj)]
+    if isinstance(obj, str):
+        return _text(obj, loc)
     if isinstance(obj, msgpack.ExtType | msgpack.Timestamp):
         raise CodecError("msgpack extension types are not allowed", loc)
     return obj
@@ -130,14 +159,14 @@ def _from_wire(obj: Any, loc: tuple) -> Any:
 
 def decode_msgpack(data: bytes) -> Any:
     try:
-        raw = msgpack.unpackb(data, raw=False, object_pairs_hook=_no_duplicates, strict_map_key=False)
-    except CodecError:
-        raise
-    except UnicodeDecodeError as e:
-        raise CodecError(f"invalid UTF-8 in a msgpack string: {e.reason}") from e
+        raw = msgpack.unpackb(data, raw=False, unicode_errors="surrogateescape", object_pairs_hook=_no_duplicates,
+                              strict_map_key=False)
     except (ValueError, msgpack.UnpackException, TypeError) as e:  # truncated, extra data, bad format
         raise CodecError(f"invalid msgpack: {e}") from e
-    return _from_wire(raw, ())
+    try:
+        return _from_wire(raw, ())
+    except RecursionError:
+        raise CodecError("msgpack nested too deeply") from None
 
 
 # ---------------------------------------------------------------- JSON
@@ -159,18 +188,48 @@ def encode_json(obj: Any) -> bytes:
     return json.dumps(obj, default=_json_default, separators=(",", ":")).encode()
 
 
+_SURROGATE = re.compile("[\ud800-\udfff]")  # left by surrogateescape: the body had invalid UTF-8
+_ESCAPED_SURROGATE = re.compile(r"\\u[dD][89a-fA-F]")  # \ud800..\udfff escapes, maybe unpaired
+
+
+def _check_json(obj: Any, loc: tuple) -> None:
+    """The slow path of decode_json: find the duplicated key or the invalid text, by its path."""
+    if isinstance(obj, _Duplicated):
+        raise CodecError(f"duplicate key {obj.key!r}", (*loc, _text(obj.key, loc, "a map key")))
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_json(v, (*loc, _text(k, loc, "a map key")))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _check_json(v, (*loc, i))
+    elif isinstance(obj, str):
+        _text(obj, loc)
+
+
 def decode_json(data: bytes) -> Any:
     # NaN/Infinity literals are parsed so that validation can name the field that holds them.
+    text = data.decode("utf-8", "surrogateescape") if isinstance(data, bytes | bytearray) else data
+    duplicated = []
+
+    def pairs_hook(pairs: list) -> dict:
+        out = _no_duplicates(pairs)
+        if isinstance(out, _Duplicated):
+            duplicated.append(out)
+        return out
+
     try:
-        return json.loads(data, object_pairs_hook=_no_duplicates)
-    except CodecError:
-        raise
-    except UnicodeDecodeError as e:
-        raise CodecError(f"body is not UTF-8: {e.reason}") from e
+        obj = json.loads(text, object_pairs_hook=pairs_hook)
+        if duplicated or _SURROGATE.search(text) or _ESCAPED_SURROGATE.search(text):
+            _check_json(obj, ())
     except json.JSONDecodeError as e:
         raise CodecError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
     except RecursionError as e:
         raise CodecError("JSON nested too deeply") from e
+    except CodecError:
+        raise
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise CodecError(f"invalid JSON: {e}") from e
+    return obj
 
 
 # ---------------------------------------------------------------- by content type
