@@ -43,7 +43,8 @@ class LiveService:
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, name="uvicorn-deploy-tests", daemon=True)
         self.thread.start()
-        self.client = httpx.Client(base_url=self.url, timeout=60)
+        auth = {"Authorization": f"Bearer {settings.api_key.get_secret_value()}"} if settings.api_key else {}
+        self.client = httpx.Client(base_url=self.url, timeout=60, headers=auth)
         self._wait_ready(120)
         self.info = self.client.get("/info").json()
 

@@ -10,9 +10,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from selenium.webdriver.common.by import By
-from selenium.webdriver.support.ui import WebDriverWait
-
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOT = Path(os.environ.get("FOREWARN_SCREENSHOT", REPO / "bench" / "results" / "dashboard.png"))
 TASKS = ["pick up the cup by the handle", "lift the cup without touching the handle",
@@ -54,7 +51,10 @@ def _full_page_png(driver) -> bytes:
     return base64.b64decode(shot["data"])
 
 
-def test_dashboard_updates_with_steer_decisions_and_logs_no_errors(live_service, chromium):
+def test_dashboard_updates_with_steer_decisions_and_logs_no_errors(chromium, live_service):
+    from selenium.webdriver.common.by import By  # selenium is imported where the browser fixture ran
+    from selenium.webdriver.support.ui import WebDriverWait
+
     driver, wait = chromium, WebDriverWait(chromium, 30, poll_frequency=0.2)
     driver.get(f"{live_service.url}/dashboard?interval=300")
     wait.until(lambda d: _page(d)["status"] == "ready" and _page(d)["bundle"] == live_service.info["bundle"]["id"])
@@ -109,3 +109,27 @@ def test_dashboard_updates_with_steer_decisions_and_logs_no_errors(live_service,
     SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
     SCREENSHOT.write_bytes(_full_page_png(driver))
     assert SCREENSHOT.stat().st_size > 10_000
+
+
+def test_dashboard_asks_for_the_api_key_and_then_shows_the_service(chromium, start_service):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    service = start_service(zenoh=False, api_key="s3cret-key")
+    driver, wait = chromium, WebDriverWait(chromium, 30, poll_frequency=0.2)
+    try:
+        driver.get(f"{service.url}/dashboard?interval=300")
+        wait.until(lambda d: _page(d)["status"] == "API key needed")
+        key_input = driver.find_element(By.ID, "key")
+        assert key_input.is_displayed()
+        key_input.send_keys("s3cret-key")
+        driver.find_element(By.CSS_SELECTOR, "#auth button").click()
+        wait.until(lambda d: _page(d)["status"] == "ready" and _page(d)["bundle"] == service.info["bundle"]["id"])
+        assert not driver.find_element(By.ID, "auth").is_displayed()
+        assert _page(driver)["service"]["auth"] == "bearer"
+        # the only console errors are the refused /stats before the key was given
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors and all("/stats" in e["message"] and "401" in e["message"] for e in errors), errors
+    finally:
+        driver.execute_script("sessionStorage.clear()")
+        service.close()
