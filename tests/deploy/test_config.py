@@ -10,6 +10,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from importlib.metadata import version
 from pathlib import Path
 
@@ -208,7 +209,11 @@ def test_a_replica_configured_as_in_compose_serves_robots_through_the_router(sta
     replica = None
     try:
         replica = start_service(zenoh_connect=[router_endpoint])
-        status = replica.client.get("/readyz").json()["zenoh"]
+        for _ in range(100):  # /readyz turns ready with the engine; the bridge opens right after
+            status = replica.client.get("/readyz").json()["zenoh"]
+            if status["state"] == "open" and status.get("routers"):
+                break
+            time.sleep(0.05)
         assert status["mode"] == "client" and status["state"] == "open" and status["routers"] == 1
         with Client.zenoh([router_endpoint], mode="client", timeout_s=60) as robot:
             answer = robot.steer(**replica.steer_body("lift the cup", n=6, k=2))
