@@ -94,8 +94,12 @@ def _evaluate(args) -> int:
     else:
         spec = load_spec(args.spec)
     env, policy = _setup(args)
-    result = evaluate(args.task, spec, make_chooser(args.steer, args.k), trials=args.trials, seed=args.seed,
-                      samples=args.samples, policy=policy, env=env, progress=not args.quiet)
+    chooser = make_chooser(args.steer, args.k)
+    try:
+        result = evaluate(args.task, spec, chooser, trials=args.trials, seed=args.seed, samples=args.samples,
+                          policy=policy, env=env, progress=not args.quiet)
+    finally:
+        chooser.close()
     steer_name = args.steer if args.steer in ("base", "oracle") else "service"
     out = args.out or Path("runs/sim_eval") / f"{args.task}_{spec.name}_{steer_name}_s{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -27,7 +27,17 @@ class Choice:
     info: dict = field(default_factory=dict)
 
 
-class BaseChooser:
+class Chooser:
+    name: str
+
+    def choose(self, env, phase: str, plans: np.ndarray, spec: TaskSpec, rng: np.random.Generator) -> Choice:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release connections (a service client's zenoh session keeps the process alive otherwise)."""
+
+
+class BaseChooser(Chooser):
     name = "base"
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:
@@ -35,7 +45,7 @@ class BaseChooser:
         return Choice(plans[i], i)
 
 
-class OracleChooser:
+class OracleChooser(Chooser):
     """Tries candidates in random order from a snapshot and takes the first the spec does not reject:
     accepted, or in an early phase not yet decidable (Fork's pick, before the place exists). When the
     spec rejects every candidate, a random one."""
@@ -56,7 +66,7 @@ class OracleChooser:
         return Choice(plans[order[0]], int(order[0]), {"simulated": len(plans), "verdict": False})
 
 
-class ServiceChooser:
+class ServiceChooser(Chooser):
     """Asks a running steering service (DESIGN §4 steer). `target` is an http(s) URL, or
     zenoh[:ENDPOINT] for the zenoh frontend. The client is imported only when used."""
 
@@ -85,8 +95,11 @@ class ServiceChooser:
                 "members": len(chosen.get("members", [])), "timings_ms": reply.get("timings_ms", {})}
         return Choice(np.asarray(reply["plan"], np.float32), None, info)
 
+    def close(self) -> None:
+        self.client.close()
 
-def make_chooser(steer: str, k: int = 6):
+
+def make_chooser(steer: str, k: int = 6) -> Chooser:
     if steer == "base":
         return BaseChooser()
     if steer == "oracle":

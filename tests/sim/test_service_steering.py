@@ -1,0 +1,87 @@
+"""The closed loop steers through a real FOREWARN service (a tiny random bundle served by `forewarn
+serve` on loopback), over HTTP and over zenoh."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from service.cli import main as forewarn
+from sim.closed_loop import ServiceChooser
+from sim.policy import BasePolicy
+from sim.spec import load_spec
+from sim.tasks.cup import NARRATIONS
+
+REPO = Path(__file__).resolve().parents[2]
+CUP_CATEGORIES = set(NARRATIONS)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    from models.bundle import make_tiny_bundle
+
+    bundle = make_tiny_bundle(tmp_path_factory.mktemp("sim_bundle") / "tiny")
+    http_port, zenoh_port = free_port(), free_port()
+    env = {**os.environ, "HF_HUB_OFFLINE": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients/python"), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host", "127.0.0.1",
+         "--port", str(http_port), "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast",
+         "--torch-threads", "1", "--log-level", "WARNING"], cwd=REPO, env=env)
+    url = f"http://127.0.0.1:{http_port}"
+    try:
+        deadline = time.monotonic() + 180
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None, f"forewarn serve exited with {proc.returncode}"
+            assert time.monotonic() < deadline, "forewarn serve did not become ready"
+            time.sleep(0.2)
+        yield {"http": url, "zenoh": f"zenoh:tcp/127.0.0.1:{zenoh_port}"}
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_service_chooser_returns_an_executable_plan_with_its_narration(service, cup_env, transport):
+    cup_env.reset(7)
+    plans, _ = BasePolicy(cup_env.task).sample(cup_env, "grasp", 24, np.random.default_rng(0))
+    chooser = ServiceChooser(service[transport], k=3)
+    try:
+        choice = chooser.choose(cup_env, "grasp", plans, load_spec("cup_serve"), np.random.default_rng(0))
+    finally:
+        chooser.close()
+    assert choice.plan.shape == (64, 8) and choice.plan.dtype == np.float32 and np.isfinite(choice.plan).all()
+    assert isinstance(choice.info["narration"], str) and choice.info["timings_ms"]["total"] > 0
+    assert 1 <= choice.info["members"] <= 24 and isinstance(choice.info["abstain"], bool)
+    assert cup_env.execute(choice.plan, "grasp").category in CUP_CATEGORIES
+
+
+def test_cli_evaluates_with_a_steering_service(service, tmp_path, capsys):
+    out = tmp_path / "service.json"
+    assert forewarn(["sim", "evaluate", "--task", "cup", "--spec", "cup_serve", "--steer", service["http"],
+                     "--trials", "2", "--samples", "24", "--k", "3", "--out", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["steer"] == service["http"] and len(result["records"]) == 2
+    for record in result["records"]:
+        (phase,) = record["phases"]
+        assert phase["mode"] in {"handle", "rim", "knock"} and phase["category"] in CUP_CATEGORIES
+        assert record["success"] == load_spec("cup_serve").succeeded(phase["outcome"])
+    assert f"steer={service['http']}" in capsys.readouterr().out
