@@ -191,11 +191,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 on a shared machine)")
     p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     try:
         report = train(args.data, args.out, args.preset, args.steps, args.batch, args.lr, args.seq_len,
                        args.val_fraction, args.seed, args.checkpoint_every, args.device, args.resume)
