@@ -25,7 +25,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import __version__, info
 from .engine import Engine, Job
-from .errors import NotReady, Problem, ShuttingDown, error_item
+from .errors import Problem, error_item
 from .logging_setup import request_context
 from .metrics import Metrics
 from .schemas import (
@@ -136,10 +136,9 @@ async def _read_body(request: Request, limit: int) -> bytes:
 
 
 def _require_ready(engine: Engine) -> None:
-    if engine.state in ("loading", "failed"):
-        raise NotReady(engine.settings.retry_after_s)
-    if engine.state != "ready":
-        raise ShuttingDown(engine.settings.retry_after_s)
+    refusal = engine.unavailable()
+    if refusal is not None:
+        raise refusal
 
 
 async def _model_call(request: Request, endpoint: str) -> Response:
@@ -280,13 +279,10 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
     async def readyz(request: Request):
         bridge = request.app.state.bridge
         zenoh_state = bridge.status() if bridge is not None else {"state": "off" if not settings.zenoh else "idle"}
-        if engine.ready:
+        p = engine.unavailable()
+        if p is None:
             return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
-        p = NotReady(settings.retry_after_s) if engine.state in ("loading", "failed") else \
-            ShuttingDown(settings.retry_after_s)
         doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
-        if engine.error:
-            doc["detail"] = f"bundle failed to load: {engine.error}"
         return JSONResponse(doc, status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)

@@ -20,7 +20,7 @@ from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import DeadlineExceeded, NotReady, Problem, QueueFull, ShuttingDown
+from .errors import DeadlineExceeded, ModelUnavailable, NotReady, Problem, QueueFull, ShuttingDown
 from .metrics import Metrics
 from .pipeline import Pipeline
 from .settings import Settings
@@ -122,14 +122,18 @@ class Engine:
         self.state = "stopped"
 
     # ------------------------------------------------------------ submitting
+    def unavailable(self) -> Problem | None:
+        """The 503 to answer while not ready (loading, failed, draining, stopped), else None."""
+        retry = self.settings.retry_after_s
+        return {"loading": NotReady(retry), "failed": ModelUnavailable(self.error, retry),
+                "draining": ShuttingDown(retry), "stopped": ShuttingDown(retry)}.get(self.state)
+
     def submit(self, job: Job) -> Future:
         """Queue a job; never blocks. Raises 503 (not ready / shutting down) or 429 (queue full)."""
-        if self.state in ("loading", "failed"):
-            self.metrics.rejected.labels("not_ready").inc()
-            raise NotReady(self.settings.retry_after_s)
-        if self.state != "ready":
-            self.metrics.rejected.labels("shutting_down").inc()
-            raise ShuttingDown(self.settings.retry_after_s)
+        refusal = self.unavailable()
+        if refusal is not None:
+            self.metrics.rejected.labels(refusal.kind).inc()
+            raise refusal
         req = job.request
         if job.endpoint == "steer":
             job.cost = min(req.k or self.settings.default_k, len(req.plans))
@@ -137,7 +141,7 @@ class Engine:
             job.cost = 0 if getattr(req, "plans", None) is None else len(req.plans)
         with self._cond:
             if len(self._queue) >= self.settings.queue_size:
-                self.metrics.rejected.labels("queue_full").inc()
+                self.metrics.rejected.labels("queue-full").inc()
                 raise QueueFull(self.settings.retry_after_s)
             self._queue.append(job)
             heapq.heappush(self._deadlines, (job.deadline, next(self._seq), job))
@@ -186,7 +190,7 @@ class Engine:
                 self.metrics.set_state(queue_depth=len(self._queue))
             for job in expired:  # outside the lock: done-callbacks may submit again
                 if not job.future.done():
-                    self.metrics.rejected.labels("deadline").inc()
+                    self.metrics.rejected.labels("deadline-exceeded").inc()
                     self._finish(job, error=DeadlineExceeded(job.deadline_ms))
 
     def _next_batch(self) -> list[Job] | None:

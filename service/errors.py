@@ -69,6 +69,12 @@ class NotReady(Problem):
         super().__init__(503, "not-ready", "the model is still loading", headers={"Retry-After": str(retry_after_s)})
 
 
+class ModelUnavailable(Problem):
+    def __init__(self, error: str | None, retry_after_s: int):
+        super().__init__(503, "model-unavailable", f"the bundle failed to load: {error}",
+                         headers={"Retry-After": str(retry_after_s)})
+
+
 class DeadlineExceeded(Problem):
     def __init__(self, deadline_ms: float):
         super().__init__(504, "deadline-exceeded", f"no answer within the deadline of {deadline_ms:g} ms")

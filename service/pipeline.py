@@ -56,6 +56,15 @@ class Pipeline:
             out += self.lm.narrate(chunk, max_new_tokens=self.settings.narration_tokens)
         return out
 
+    def calibration(self, ks: Sequence[int]) -> str:
+        """The choice calibration for a batch: the setting, else the bundle's; 'prior' falls back to
+        'cyclic' when no prior was measured for one of the batch's candidate counts."""
+        mode = self.settings.choice_calibration or getattr(self.lm, "calibration", "cyclic")
+        prior = getattr(self.lm, "position_prior", {})
+        if mode == "prior" and any(k > 1 and k not in prior for k in ks):
+            return "cyclic"
+        return mode
+
     def _judge(self, items: Sequence[tuple[str, list[str]]]) -> list[torch.Tensor]:
         """judge_many takes at most JUDGE_CHUNK narrations per item; longer verify requests are split
         into several items of one batched call and put back together."""
@@ -112,7 +121,8 @@ class Pipeline:
         t0 = time.perf_counter()
         steer = [i for i in range(n) if requests[i][0] == "steer"]
         judged = [i for i in range(n) if requests[i][0] in ("steer", "verify")]
-        scores = dict(zip(steer, self.lm.choose_many([(requests[i][1].task, narrations[i]) for i in steer]),
+        items = [(requests[i][1].task, narrations[i]) for i in steer]
+        scores = dict(zip(steer, self.lm.choose_many(items, calibrate=self.calibration([len(n) for _, n in items])),
                           strict=True)) if steer else {}
         p_success = dict(zip(judged, self._judge([(requests[i][1].task, narrations[i]) for i in judged]),
                              strict=True)) if judged else {}

@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     warmup: bool = True
     drain_timeout_s: float = Field(30.0, ge=0)
     narration_tokens: int = Field(32, ge=1, le=256)
+    choice_calibration: Literal["cyclic", "prior", "none"] | None = Field(
+        None, description="position-bias calibration of the choice (default: the bundle's); 'cyclic' asks "
+                          "K orders, 'prior' asks once and subtracts a measured prior (K times cheaper)")
 
     # zenoh
     zenoh: bool = Field(True, description="start the zenoh bridge")

@@ -139,8 +139,8 @@ class ZenohBridge:
         if not self._authorised(attachment):
             raise Problem(401, "unauthorized", "missing or wrong API key (attachment 'Bearer <key>')")
         engine = self.engine
-        if engine.spec is None:  # still loading; once loaded, submit answers 503 while shutting down
-            raise NotReady(self.settings.retry_after_s)
+        if engine.spec is None:  # loading or failed; once loaded, submit answers 503 while shutting down
+            raise engine.unavailable() or NotReady(self.settings.retry_after_s)
         if not payload:
             raise Problem(422, "validation-error", "empty payload; send a msgpack request",
                           [error_item(["body"], "empty")])
@@ -163,8 +163,9 @@ class ZenohBridge:
             if endpoint == "info":
                 if not self._authorised(query.attachment):
                     raise Problem(401, "unauthorized", "missing or wrong API key (attachment 'Bearer <key>')")
-                if not self.engine.ready:
-                    raise NotReady(self.settings.retry_after_s)
+                refusal = self.engine.unavailable()
+                if refusal is not None:
+                    raise refusal
                 self._reply(query, key, endpoint, received, service_info(self.engine, self.settings, self),
                             content_type)
                 return

@@ -38,17 +38,17 @@ class LiveServer:
     def engine(self):
         return self.app.state.engine
 
-    def start(self, timeout_s: float = 60.0) -> LiveServer:
+    def start(self, timeout_s: float = 60.0, probe: str = "/readyz") -> LiveServer:
         self.thread.start()
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             try:
-                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
+                if httpx.get(f"{self.url}{probe}", timeout=2).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass
             time.sleep(0.05)
-        raise RuntimeError(f"server on {self.url} not ready: {self.engine.state} {self.engine.error}")
+        raise RuntimeError(f"server on {self.url}: {probe} not 200: {self.engine.state} {self.engine.error}")
 
     def stop(self) -> None:
         self.server.should_exit = True
@@ -74,20 +74,26 @@ def service_settings(**overrides):
 
 
 @pytest.fixture(scope="session")
-def make_server(bundle):
-    """Start an app over the shared bundle with test settings (+ overrides); stopped at session end."""
-    from service.app import create_app
-
+def serve_app():
+    """serve_app(app, probe="/readyz") -> a started LiveServer; all are stopped at session end."""
     started = []
 
-    def make(**overrides) -> LiveServer:
-        server = LiveServer(create_app(service_settings(**overrides), bundle=bundle)).start()
+    def start(app, probe: str = "/readyz") -> LiveServer:
+        server = LiveServer(app).start(probe=probe)
         started.append(server)
         return server
 
-    yield make
+    yield start
     for server in started:
         server.stop()
+
+
+@pytest.fixture(scope="session")
+def make_server(bundle, serve_app):
+    """Start an app over the shared bundle with test settings (+ overrides)."""
+    from service.app import create_app
+
+    return lambda **overrides: serve_app(create_app(service_settings(**overrides), bundle=bundle))
 
 
 @pytest.fixture(scope="session")

@@ -94,3 +94,13 @@ def test_cli_over_zenoh_and_health(server, rng, make, tmp_path, capsys):
     assert "steer: 1/1 ok" in capsys.readouterr().out
     assert cli_main(["health", "--server", server.url]) == 0
     assert json.loads(capsys.readouterr().out)["ready"] is True
+
+
+def test_the_client_package_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, forewarn_client, forewarn_client.cli; c = forewarn_client.Client('http://127.0.0.1:1'); "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr

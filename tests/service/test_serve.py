@@ -112,7 +112,25 @@ def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free
 
 @pytest.mark.parametrize("args, message", [(["--bundle", "/nonexistent/bundle"], "no bundle at"),
                                            (["--server-id", "a/b"], "server_id")])
-def test_serve_refuses_a_missing_bundle_or_bad_settings(args, message, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--no-zenoh", *args], cwd=REPO, env=_env(),
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and message in proc.stderr
+def test_serve_refuses_a_missing_bundle_or_bad_settings(args, message, capsys):
+    from service.cli import main
+
+    assert main(["serve", "--no-zenoh", *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_bundle_that_fails_to_load_keeps_liveness_and_reports_why(serve_app, tmp_path, rng, make):
+    from service.app import create_app
+    from service.settings import Settings
+
+    srv = serve_app(create_app(Settings(zenoh=False, bundle=tmp_path / "missing")), probe="/healthz")
+    end = time.monotonic() + 10
+    while srv.engine.state != "failed" and time.monotonic() < end:
+        time.sleep(0.02)
+    ready = httpx.get(f"{srv.url}/readyz")
+    assert ready.status_code == 503 and ready.json()["state"] == "failed"
+    assert "missing" in ready.json()["detail"] and ready.json()["type"].endswith("model-unavailable")
+    r = httpx.post(f"{srv.url}/steer", content=codec.encode_msgpack(make.steer(rng, n=2)),
+                   headers={"Content-Type": codec.MSGPACK})
+    assert r.status_code == 503 and r.json()["type"].endswith("model-unavailable")
+    assert httpx.get(f"{srv.url}/healthz").status_code == 200

@@ -203,3 +203,28 @@ def test_liveliness_discovery_and_failover_between_replicas(server, rng, make, f
     finally:
         replicas[1].close()
         hung.close()
+
+
+def test_client_mode_against_a_bridge_in_router_mode(server, rng, make, free_port):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = server.app.state.settings.model_copy(update={"server_id": "routed", "zenoh_mode": "router",
+                                                            "zenoh_listen": [endpoint]})
+    bridge = ZenohBridge(server.engine, settings)
+    bridge.start()
+    try:
+        assert bridge.status()["state"] == "open"
+        body = make.steer(rng, n=4)
+        with Client.zenoh([endpoint], mode="client", timeout_s=20) as client:
+            assert client.wait_for_servers(1, 10) == ["routed"]
+            assert "chosen" in client.steer(body["task"], body["observation"], body["plans"])
+    finally:
+        bridge.close()
+
+
+def test_an_unreachable_zenoh_setting_leaves_http_serving(server):
+    settings = server.app.state.settings.model_copy(update={"server_id": "broken",
+                                                            "zenoh_listen": ["tcp/203.0.113.1:1"]})
+    bridge = ZenohBridge(server.engine, settings)  # TEST-NET-3 address: not ours, so listening fails
+    bridge.start()
+    assert bridge.status()["state"] == "failed" and bridge.status()["error"]
+    bridge.close()

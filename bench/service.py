@@ -1,0 +1,371 @@
+"""Benchmark of the steering service: /steer with N plans -> K modes, per stage and end to end (median,
+p95) over HTTP-JSON, HTTP-msgpack and zenoh; throughput at 1, 4 and 16 concurrent clients; and, in the
+same run on the same model, the paper-style pipeline (one narration at a time, then free-text
+reasoning to pick) as the baseline, reported as a ratio. Plan aggregation is also timed against
+tslearn's TimeSeriesKMeans (the paper's implementation).
+
+The server runs as a real `forewarn serve` process on loopback; the baseline runs in this process on
+its own copy of the same bundle, while the server is idle. Prints a table, writes JSON to
+bench/results/.
+
+    python bench/service.py                      # bundles/cup, or an untrained SmolLM2 timing bundle
+    python bench/service.py --bundle DIR --reps 10
+    python bench/service.py --quick              # tiny random bundle, few repetitions (smoke run)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(REPO / "clients" / "python")]
+
+from forewarn_client import Client  # noqa: E402
+
+from models.aggregate import aggregate_plans  # noqa: E402
+from models.world_model import downsample  # noqa: E402
+
+STAGES = ("queue", "aggregate", "world_model", "narrate", "verify", "total")
+REASONING = ("Think about each behaviour in turn: does it fulfil the task? Then end with a line "
+             "'Answer: <letter>'.")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stats(values) -> dict:
+    arr = np.asarray(values, dtype=float)
+    return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)), "n": int(arr.size)}
+
+
+# ---------------------------------------------------------------- bundles
+
+
+def timing_bundle(out: Path) -> Path:
+    """An untrained bundle of the real sizes: the `small` world model and SmolLM2-135M with fresh
+    LoRA adapters and projector. Its answers mean nothing; its timings are those of a trained one."""
+    from models.backbone import DEFAULT_BACKBONE, load_backbone
+    from models.bundle import Bundle
+    from models.latent_lm import LatentLM
+    from models.world_model import WorldModel, WorldModelConfig
+
+    if (out / "bundle.json").is_file():
+        return out
+    torch.manual_seed(0)
+    wm = WorldModel(WorldModelConfig.preset("small")).eval()
+    model, tokenizer = load_backbone(DEFAULT_BACKBONE, "cpu")
+    lm = LatentLM.create(model, tokenizer, wm.latent_dim, random_init=True)
+    return Bundle.write(out, wm, lm, name="timing-smollm2-untrained", backbone=DEFAULT_BACKBONE,
+                        extra={"note": "untrained adapters and world model: for timings only"})
+
+
+def pick_bundle(args) -> tuple[Path, str]:
+    if args.bundle:
+        return Path(args.bundle), "given"
+    if args.quick:
+        from models.bundle import make_tiny_bundle
+
+        return make_tiny_bundle(REPO / "cache" / "bench-tiny-bundle"), "tiny random (--quick)"
+    if (REPO / "bundles" / "cup" / "bundle.json").is_file():
+        return REPO / "bundles" / "cup", "default bundle"
+    return timing_bundle(REPO / "cache" / "bench-timing-bundle"), "untrained SmolLM2-135M (bundles/cup not found)"
+
+
+# ---------------------------------------------------------------- requests
+
+
+def multimodal_request(info: dict, n: int, seed: int, task: str) -> dict:
+    """N plans drawn around 6 smooth behaviour modes inside the action range, as a multimodal policy
+    would sample them, plus a random observation of the right shapes."""
+    rng = np.random.default_rng(seed)
+    obs, act = info["observation"], info["action"]
+    norm = act.get("normalization") or {"low": [-1.0] * act["dim"], "high": [1.0] * act["dim"]}
+    low, high = np.asarray(norm["low"]), np.asarray(norm["high"])
+    t = np.linspace(0, 1, act["horizon"])[:, None]
+    starts, ends = rng.uniform(0.3, 0.7, (6, act["dim"])), rng.uniform(0.1, 0.9, (6, act["dim"]))
+    plans = []
+    for i in range(n):
+        m = i % 6
+        tt = np.clip(t + rng.uniform(-0.05, 0.05), 0, 1)
+        unit = starts[m] + (ends[m] - starts[m]) * tt + 0.05 * np.sin((m + 1) * np.pi * tt)
+        plans.append(low + (high - low) * np.clip(unit + rng.normal(0, 0.01, unit.shape), 0, 1))
+    images = {c: rng.integers(0, 256, obs["image_shape"], dtype=np.uint8) for c in obs["cameras"]}
+    return {"task": task, "plans": np.asarray(plans, np.float32), "k": 6,
+            "observation": {"images": images, "proprio": rng.uniform(-0.5, 0.5, obs["proprio_dim"]).astype(np.float32)}}
+
+
+# ---------------------------------------------------------------- the server
+
+
+class ServeProcess:
+    def __init__(self, bundle: Path, threads: int, max_batch: int):
+        self.port, self.zport = free_port(), free_port()
+        self.url, self.zenoh = f"http://127.0.0.1:{self.port}", f"tcp/127.0.0.1:{self.zport}"
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients" / "python")]),
+               "FOREWARN_MAX_PLANS": "256", "FOREWARN_MAX_BATCH_CANDIDATES": str(6 * max_batch),
+               "FOREWARN_QUEUE_SIZE": "256", "FOREWARN_MAX_DEADLINE_MS": "3600000",
+               "FOREWARN_DEFAULT_DEADLINE_MS": "3600000"}  # big batches of a real LM on 2 cores take minutes
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host", "127.0.0.1",
+             "--port", str(self.port), "--zenoh-listen", self.zenoh, "--no-multicast", "--server-id", "bench",
+             "--torch-threads", str(threads), "--max-batch", str(max_batch), "--log-level", "WARNING"],
+            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def wait_ready(self, timeout_s: float = 600) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"forewarn serve exited: {self.proc.stderr.read()[-3000:]}")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        raise TimeoutError("forewarn serve did not become ready")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def measure_transport(client: Client, body: dict, reps: int) -> dict:
+    client.request("steer", body)  # warm the connection
+    e2e, server = [], {s: [] for s in STAGES}
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        doc = client.request("steer", body)
+        e2e.append((time.perf_counter() - t0) * 1000)
+        for s in STAGES:
+            server[s].append(doc["timings_ms"][s])
+    return {"end_to_end_ms": stats(e2e), "server_ms": {s: stats(v) for s, v in server.items()}}
+
+
+def measure_throughput(url: str, body: dict, concurrency: int, per_client: int) -> dict:
+    clients = [Client(url, timeout_s=600, retries=0) for _ in range(concurrency)]
+    latencies, batch_sizes, barrier = [], [], threading.Barrier(concurrency)
+    lock = threading.Lock()
+
+    def run(c: Client) -> None:
+        barrier.wait()
+        for _ in range(per_client):
+            t0 = time.perf_counter()
+            doc = c.request("steer", body)
+            with lock:
+                latencies.append((time.perf_counter() - t0) * 1000)
+                batch_sizes.append(doc["batch"]["size"])
+
+    threads = [threading.Thread(target=run, args=(c,)) for c in clients]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    for c in clients:
+        c.close()
+    return {"concurrency": concurrency, "requests": len(latencies), "wall_s": wall,
+            "throughput_per_s": len(latencies) / wall, "latency_ms": stats(latencies),
+            "mean_batch_size": float(np.mean(batch_sizes))}
+
+
+# ---------------------------------------------------------------- the paper-style baseline
+
+
+def reasoning_pick(lm, task: str, narrations: list[str], max_new_tokens: int) -> tuple[int, str]:
+    """Free-text reasoning over the options with plain `generate`, then the letter it names."""
+    from models.latent_lm import LABELS
+
+    options = "\n".join(f"{LABELS[i]}. {n}" for i, n in enumerate(narrations))
+    user = lm.prompts["choose"].format(task=task, options=options).rsplit("\n", 1)[0] + "\n" + REASONING
+    messages = [{"role": "system", "content": lm.prompts["system"]}, {"role": "user", "content": user}]
+    ids = lm.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
+                                           return_dict=True)
+    verifier = lm.verifier if isinstance(lm.verifier, str) else "base"
+    with torch.inference_mode(), lm.adapter(verifier):
+        out = lm.model.generate(input_ids=ids["input_ids"].to(lm.device), attention_mask=ids["attention_mask"].to(
+            lm.device), max_new_tokens=max_new_tokens, min_new_tokens=max_new_tokens, do_sample=False,
+            pad_token_id=lm.tokenizer.pad_token_id)
+    text = lm.tokenizer.decode(out[0, ids["input_ids"].shape[1]:], skip_special_tokens=True)
+    found = re.findall(rf"Answer:\s*([{LABELS[:len(narrations)]}])", text)
+    return (LABELS.index(found[-1]) if found else 0), text
+
+
+def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
+    """The paper's pipeline shape: aggregate, imagine, narrate each candidate on its own, then let the
+    LM reason in free text and read the chosen letter from its answer."""
+    wm, lm = bundle.world_model, bundle.lm
+    times = {}
+    t0 = time.perf_counter()
+    modes, _ = aggregate_plans(req["plans"], k)
+    times["aggregate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    obs = req["observation"]
+    with torch.inference_mode():
+        images = {c: torch.from_numpy(obs["images"][c][None]).to(wm.device) for c in wm.cfg.cameras}
+        latents = downsample(wm.imagine_plans(images, torch.from_numpy(obs["proprio"][None]), torch.from_numpy(modes)),
+                             lm.n_latents)
+    times["world_model"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    narrations = [lm.narrate(latents[i:i + 1])[0] for i in range(len(modes))]
+    times["narrate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    chosen, _ = reasoning_pick(lm, req["task"], narrations, reasoning_tokens)
+    times["verify"] = time.perf_counter() - t0
+    times["total"] = sum(times.values())
+    return {"chosen": chosen, **{f"{s}_ms": v * 1000 for s, v in times.items()}}
+
+
+def service_pipeline_inprocess(pipeline, parsed) -> dict:
+    t0 = time.perf_counter()
+    res = pipeline.run([("steer", parsed)])[0]
+    return {**{f"{s}_ms": v for s, v in res["stage_ms"].items()}, "total_ms": (time.perf_counter() - t0) * 1000}
+
+
+# ---------------------------------------------------------------- main
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", help="bundle directory (default: bundles/cup, else an untrained timing bundle)")
+    parser.add_argument("--quick", action="store_true", help="tiny random bundle, 3 repetitions")
+    parser.add_argument("--reps", type=int, default=5, help="sequential requests per transport")
+    parser.add_argument("--n", type=int, default=100, help="plans per request")
+    parser.add_argument("--concurrency", default="1,4,16")
+    parser.add_argument("--per-client", type=int, default=2, help="requests per client in the throughput runs")
+    parser.add_argument("--baseline-reps", type=int, default=3)
+    parser.add_argument("--reasoning-tokens", type=int, default=64, help="free-text reasoning length (baseline)")
+    # one intra-op thread: on a shared 2-core machine a second one spins against other work and is
+    # several times slower; raise it on a dedicated machine
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (server and baseline)")
+    parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
+    parser.add_argument("--out", help="JSON output (default bench/results/service-<bundle>.json)")
+    args = parser.parse_args()
+    if args.quick:
+        args.reps, args.baseline_reps, args.per_client = 3, 2, 1
+    torch.set_num_threads(args.threads)
+    concurrency = [int(c) for c in args.concurrency.split(",")]
+
+    from models.bundle import Bundle
+    from service.pipeline import Pipeline
+    from service.schemas import validate_request
+    from service.settings import Settings
+
+    bundle_path, origin = pick_bundle(args)
+    print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K=6", flush=True)
+    server = ServeProcess(bundle_path, args.threads, max_batch=max(concurrency))
+    results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": 6,
+                     "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                     "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    try:
+        server.wait_ready()
+        with Client(server.url, timeout_s=600) as probe:
+            info = probe.info()
+        results["bundle_id"] = info["bundle"]["id"]
+        body = multimodal_request(info, args.n, 0, "pick up the cup by its handle and keep it upright")
+        transports = {}
+        for name, make in (("http-json", lambda: Client(server.url, encoding="json", timeout_s=600)),
+                           ("http-msgpack", lambda: Client(server.url, encoding="msgpack", timeout_s=600)),
+                           ("zenoh", lambda: Client.zenoh([server.zenoh], timeout_s=600, server_id="bench"))):
+            print(f"  {name} x{args.reps} ...", flush=True)
+            with make() as client:
+                transports[name] = measure_transport(client, body, args.reps)
+        results["transports"] = transports
+        results["throughput"] = []
+        for c in concurrency:
+            print(f"  throughput, {c} concurrent clients ...", flush=True)
+            results["throughput"].append(measure_throughput(server.url, body, c, max(args.per_client,
+                                                                                      3 if c == 1 else 1)))
+    finally:
+        server.stop()
+
+    print(f"  baseline (paper-style) x{args.baseline_reps} and the service pipeline in process ...", flush=True)
+    bundle = Bundle.load(bundle_path, device="cpu")
+    pipeline = Pipeline(bundle, Settings(zenoh=False, max_plans=256))
+    pipeline.warm_up()
+    parsed = validate_request("steer", body)
+    paper, ours = [], []
+    for _ in range(args.baseline_reps):  # alternated, so that both see the same machine load
+        paper.append(paper_style_steer(bundle, body, 6, args.reasoning_tokens))
+        ours.append(service_pipeline_inprocess(pipeline, parsed))
+    results["baseline_paper_style_ms"] = {s: stats([p[f"{s}_ms"] for p in paper]) for s in STAGES if s != "queue"}
+    results["service_pipeline_inprocess_ms"] = {s: stats([p[f"{s}_ms"] for p in ours]) for s in STAGES
+                                                if s != "queue"}
+    base_total = results["baseline_paper_style_ms"]["total"]["median"]
+    results["speedup_vs_baseline"] = {
+        "service_pipeline_inprocess": base_total / results["service_pipeline_inprocess_ms"]["total"]["median"],
+        **{name: base_total / t["end_to_end_ms"]["median"] for name, t in transports.items()}}
+
+    t0 = time.perf_counter()
+    labels = [aggregate_plans(body["plans"], 6)[1] for _ in range(5)][0]
+    results["aggregation_ms"] = {"ours": (time.perf_counter() - t0) / 5 * 1000}
+    if not args.no_tslearn:
+        from sklearn.metrics import adjusted_rand_score
+        from tslearn.clustering import TimeSeriesKMeans
+
+        TimeSeriesKMeans(n_clusters=2, metric="dtw", max_iter=1).fit(body["plans"][:4, :8])  # JIT compile
+        t0 = time.perf_counter()
+        ref = TimeSeriesKMeans(n_clusters=6, metric="dtw", random_state=0).fit(body["plans"]).labels_
+        results["aggregation_ms"]["tslearn"] = (time.perf_counter() - t0) * 1000
+        results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
+
+    print_table(results)
+    name = results["bundle_id"].split("@")[0]
+    out = Path(args.out) if args.out else REPO / "bench" / "results" / f"service-{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    print(f"\nwrote {out}")
+    return 0
+
+
+def print_table(r: dict) -> None:
+    print(f"\n/steer N={r['n']} -> K={r['k']}, bundle {r['bundle_id']} ({r['bundle_origin']}), "
+          f"{r['torch_threads']} torch threads")
+    head = f"{'transport':<14}{'e2e med':>9}{'e2e p95':>9}" + "".join(f"{s:>12}" for s in STAGES[:-1])
+    print(head + "   (server stage medians, ms)")
+    for name, t in r["transports"].items():
+        e = t["end_to_end_ms"]
+        print(f"{name:<14}{e['median']:>9.1f}{e['p95']:>9.1f}"
+              + "".join(f"{t['server_ms'][s]['median']:>12.1f}" for s in STAGES[:-1]))
+    print(f"\n{'clients':<10}{'req/s':>8}{'lat med':>10}{'lat p95':>10}{'mean batch':>12}")
+    for t in r["throughput"]:
+        print(f"{t['concurrency']:<10}{t['throughput_per_s']:>8.2f}{t['latency_ms']['median']:>10.1f}"
+              f"{t['latency_ms']['p95']:>10.1f}{t['mean_batch_size']:>12.2f}")
+    print(f"\n{'pipeline (in process)':<28}" + "".join(f"{s:>12}" for s in STAGES[1:]))
+    for label, key in (("paper-style baseline", "baseline_paper_style_ms"),
+                       ("service", "service_pipeline_inprocess_ms")):
+        print(f"{label:<28}" + "".join(f"{r[key][s]['median']:>12.1f}" for s in STAGES[1:]))
+    print("speed-up vs the paper-style baseline: "
+          + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()))
+    a = r["aggregation_ms"]
+    line = f"aggregation N={r['n']}: ours {a['ours']:.1f} ms"
+    if "tslearn" in a:
+        line += (f", tslearn {a['tslearn']:.0f} ms ({a['tslearn'] / a['ours']:.0f}x), "
+                 f"ARI vs tslearn {a['ari_vs_tslearn']:.3f}")
+    print(line)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
