@@ -45,6 +45,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: on Linux, get SIGTERM when the parent dies, so that a test run killed
+    hard (timeout, Ctrl-C twice) leaves no server behind."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 class ServerProcess:
     """`forewarn serve` as a child process with fixed ports, so that it can be killed (SIGKILL, no
     goodbye) and started again on the same HTTP port and zenoh endpoint. Settings go in as FOREWARN_*
@@ -78,7 +87,8 @@ class ServerProcess:
         env.update({f"FOREWARN_{k.upper()}": v if isinstance(v, str) else json.dumps(v)
                     for k, v in self.settings.items()})
         with open(self.log_path, "ab") as log:  # the child keeps its own copy of the descriptor
-            self.proc = subprocess.Popen(self.command(), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(self.command(), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                         preexec_fn=_die_with_parent)
         return self
 
     def wait_ready(self, timeout_s: float = 180.0) -> ServerProcess:

@@ -54,10 +54,11 @@ def logs(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def server(bundle_dir, logs):
-    srv = ServerProcess(bundle_dir, server_id="rel-main", zenoh=True, settings=SERVER_SETTINGS, log_dir=logs)
-    srv.start().wait_ready()
-    yield srv
-    srv.stop()
+    srv = ServerProcess(bundle_dir, server_id="rel-main", zenoh=True, settings=SERVER_SETTINGS, log_dir=logs).start()
+    try:
+        yield srv.wait_ready()
+    finally:
+        srv.stop()
 
 
 @pytest.fixture(scope="session")
