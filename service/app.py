@@ -22,6 +22,7 @@ from forewarn_client import codec
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from . import __version__, info
 from .engine import Engine, Job
@@ -120,18 +121,27 @@ def _encoded(obj, request: Request, request_type: str = codec.JSON, status_code:
     return Response(codec.encode(obj, media), status_code=status_code, media_type=media)
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def _read_body(request: Request, limit: int, timeout_s: float) -> bytes:
     length = request.headers.get("content-length")
     if length and length.isdigit() and int(length) > limit:
         raise Problem(413, "payload-too-large", f"body of {length} bytes, the limit is {limit}",
                       [error_item(["body"], f"{length} bytes, the limit is {limit}")])
     chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise Problem(413, "payload-too-large", f"body over the limit of {limit} bytes",
-                          [error_item(["body"], f"more than {limit} bytes")])
-        chunks.append(chunk)
+    try:
+        with anyio.fail_after(timeout_s):  # a stalled or trickling client must not hold a handler for ever
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise Problem(413, "payload-too-large", f"body over the limit of {limit} bytes",
+                                  [error_item(["body"], f"more than {limit} bytes")])
+                chunks.append(chunk)
+    except TimeoutError:
+        raise Problem(408, "request-timeout", f"the body did not arrive within {timeout_s:g} s",
+                      [error_item(["body"], f"not received within {timeout_s:g} s")],
+                      headers={"Connection": "close"}) from None
+    except ClientDisconnect:  # nobody reads this answer; it keeps a hang-up out of the 500s
+        raise Problem(400, "client-disconnected", "the client went away before sending its body",
+                      [error_item(["body"], "incomplete")]) from None
     return b"".join(chunks)
 
 
@@ -148,7 +158,7 @@ async def _model_call(request: Request, endpoint: str) -> Response:
     if content_type not in (codec.JSON, codec.MSGPACK):
         raise Problem(415, "unsupported-media-type", f"Content-Type {content_type!r}; send application/json "
                       "or application/msgpack", [error_item(["header", "content-type"], "unsupported")])
-    body = await _read_body(request, settings.max_body_bytes)
+    body = await _read_body(request, settings.max_body_bytes, settings.read_timeout_s)
     _require_ready(engine)
     args = (endpoint, body, content_type, engine.spec, settings)
     req = (await anyio.to_thread.run_sync(parse_request, *args) if len(body) > OFFLOAD_BYTES

@@ -40,6 +40,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-format", choices=("json", "text"), default="json")
 
 
+def head_timeout_protocol(timeout_s: float):
+    """uvicorn's h11 protocol with a deadline for each request head. uvicorn has none, so a client that
+    connects and stalls before or inside its headers would hold its socket for ever (the app bounds
+    the body itself)."""
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeadTimeoutH11(H11Protocol):
+        _head_timer = None
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._head_timer = self.loop.call_later(timeout_s, self._head_timed_out)
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            waiting_for_head = self.conn.their_state is h11.IDLE
+            if waiting_for_head and self._head_timer is None:
+                self._head_timer = self.loop.call_later(timeout_s, self._head_timed_out)
+            elif not waiting_for_head:
+                self._cancel_head_timer()
+
+        def connection_lost(self, exc) -> None:
+            self._cancel_head_timer()
+            super().connection_lost(exc)
+
+        def _cancel_head_timer(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+                self.transport.close()
+
+    return HeadTimeoutH11
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -72,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
             super().handle_exit(sig, frame)
 
     server = Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
+                                   http=head_timeout_protocol(settings.read_timeout_s),
                                    timeout_graceful_shutdown=int(settings.drain_timeout_s) or None))
 
     def fatal(error: str) -> None:

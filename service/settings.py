@@ -33,6 +33,8 @@ class Settings(BaseSettings):
     host: str = "0.0.0.0"
     port: int = Field(8000, ge=0, le=65535)
     api_key: SecretStr | None = Field(None, description="when set, requests need 'Authorization: Bearer <key>'")
+    read_timeout_s: float = Field(30.0, gt=0, description="a client must send its request head, then its body, "
+                                  "within this many seconds each (stalled clients get 408 or are disconnected)")
 
     # request limits (reported by /info; over them -> 413)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
