@@ -53,7 +53,7 @@ def gguf_path(name: str = DEFAULT_BACKBONE) -> Path:
     return path
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -94,7 +94,7 @@ def ensure_builtin(name: str = DEFAULT_BACKBONE) -> Path:
         try:
             convert_gguf(src, tmp)
             (tmp / "source.json").write_text(json.dumps(
-                {"gguf": str(src), "size": src.stat().st_size, "sha256": _sha256(src)}, indent=1))
+                {"gguf": str(src), "size": src.stat().st_size, "sha256": sha256_file(src)}, indent=1))
             if final.exists():
                 shutil.rmtree(final)
             tmp.rename(final)  # atomic: readers never see a half-written directory

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from safetensors import safe_open
 
-from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone
+from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone, sha256_file
 from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM
 from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
 
@@ -41,14 +41,6 @@ BACKBONE_DIR = "backbone"
 
 class BundleError(ValueError):
     """The bundle cannot be used; the message names the file or field at fault."""
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _hash_tree(root: Path) -> dict[str, str]:
@@ -202,7 +194,7 @@ class Bundle:
         lm = LatentLM.load(model, tokenizer, in_dim, path / lm_spec["adapter"], path / lm_spec["projector"]["file"],
                            verifier_dir if chosen == "verifier" else None, n_latents=lm_spec.get("n_latents", 16),
                            prompts=prompts, verifier=chosen, calibration=verifier_spec.get("calibration", "cyclic"),
-                           position_prior=prior)
+                           position_prior=prior, choice_method=verifier_spec.get("choice_method", "mcq"))
         if merge:
             lm.merge()
         return cls(path, manifest, world_model, lm)

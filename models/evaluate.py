@@ -63,19 +63,20 @@ def narration_category(task: str, phase: str, narration: str) -> str | None:
 # ------------------------------------------------------------------------------------- choice / judge
 
 
-def choice_report(lm: LatentLM, items: Sequence, calibrate: str = "cyclic", batch: int = 8) -> dict:
+def choice_report(lm: LatentLM, items: Sequence, calibrate: str = "cyclic", batch: int = 8,
+                  method: str = "mcq") -> dict:
     """Accuracy (the top candidate fulfils the task) and where the picks and the right answers sit,
     which shows any position bias."""
     picks, correct = [], 0
     for i in range(0, len(items), batch):
         chunk = items[i:i + batch]
-        for item, probs in zip(chunk, lm.choose_many([(c.task, c.narrations) for c in chunk], calibrate),
+        for item, probs in zip(chunk, lm.choose_many([(c.task, c.narrations) for c in chunk], calibrate, method),
                                strict=True):
             pick = int(probs.argmax())
             picks.append(pick)
             correct += pick in item.good
     n = len(items)
-    return {"accuracy": correct / n, "n": n, "calibration": calibrate,
+    return {"accuracy": correct / n, "n": n, "method": method, "calibration": calibrate if method == "mcq" else None,
             "pick_position_rate": [round(picks.count(j) / n, 3) for j in range(6)],
             "good_position_rate": [round(sum(j in c.good for c in items) / n, 3) for j in range(6)]}
 
@@ -91,10 +92,11 @@ def judge_report(lm: LatentLM, items: Sequence, batch: int = 16) -> dict:
     return {"accuracy": (tp + tn) / len(items), "tpr": tp / max(pos, 1), "tnr": tn / max(neg, 1), "n": len(items)}
 
 
-def paper_reports(lm: LatentLM, n: int, seed: int, calibrate: str = "cyclic") -> dict:
+def paper_reports(lm: LatentLM, n: int, seed: int, calibrate: str = "cyclic", method: str = "mcq") -> dict:
     from models.verifier_corpus import PAPER_TASKS, paper_choice_items
 
-    return {name: choice_report(lm, paper_choice_items(name, n, seed), calibrate) for name in PAPER_TASKS}
+    return {name: choice_report(lm, paper_choice_items(name, n, seed), calibrate, method=method)
+            for name in PAPER_TASKS}
 
 
 def _load_verifier(args) -> LatentLM:
@@ -112,14 +114,14 @@ def run_choice(args) -> dict:
 
     lm = _load_verifier(args)
     out = {}
-    if "prior" in args.calibration and not lm.position_prior:
+    if "mcq:prior" in args.variants and not lm.position_prior:
         lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", 120, args.seed + 3000)])
-    for key in args.calibration:
-        calibrate = key
-        out[key] = {split: choice_report(lm, list(choice_items(split, args.n, args.seed + 2000)), calibrate)
-                    for split in ("seen", "unseen")}
-        out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate)
-        print(f"{key}: seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
+    for key in args.variants:
+        method, _, calibrate = key.partition(":")
+        out[key] = {split: choice_report(lm, list(choice_items(split, args.n, args.seed + 2000)), calibrate or None,
+                                         method=method) for split in ("seen", "unseen")}
+        out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate or None, method)
+        print(f"{key:11s} seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
               + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
     out["judge"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
                     for split in ("seen", "unseen")}
@@ -164,8 +166,16 @@ def run_latency(args) -> dict:
         with lm._inference("narrator"):
             lm._greedy([ids] * args.k, latents, [start] * args.k, args.tokens)
 
+    def unshared():
+        lm.share_prefix = False
+        try:
+            ours()
+        finally:
+            lm.share_prefix = True
+
     out = {"device": str(lm.device), "threads": torch.get_num_threads(), "k": args.k, "new_tokens": args.tokens,
            "narrate_s": _median_time(ours, args.repeats),
+           "narrate_without_shared_prefix_s": _median_time(unshared, args.repeats),
            "narrate_generate_baseline_s": _median_time(baseline, args.repeats),
            "choose_cyclic_s": _median_time(lambda: lm.choose(task, narrations, "cyclic"), args.repeats),
            "choose_one_pass_s": _median_time(lambda: lm.choose(task, narrations, "none"), args.repeats),
@@ -187,8 +197,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ch.add_argument("--backbone", default="smollm2-135m-instruct",
                     help="with --verifier-adapter, or alone for the zero-shot backbone")
     ch.add_argument("--n", type=int, default=100, help="items per split")
-    ch.add_argument("--calibration", nargs="+", default=["cyclic"], choices=["cyclic", "prior", "none"],
-                    help="position-bias calibrations to report (none = raw, shows the bias)")
+    ch.add_argument("--variants", nargs="+", default=["mcq:cyclic", "judge"],
+                    choices=["mcq:cyclic", "mcq:prior", "mcq:none", "judge"],
+                    help="choose() methods to report: multiple choice with a position-bias calibration "
+                         "(none = raw, shows the bias), or per-candidate judgement")
     lat = sub.add_parser("latency", help="median latency of narrate / choose / judge")
     lat.add_argument("--bundle", type=Path, required=True)
     lat.add_argument("--k", type=int, default=6)

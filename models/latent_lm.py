@@ -31,7 +31,8 @@ LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", 
 LATENT_MARK = "<|latents|>"  # stands in the prompt text where the soft tokens go
 LABELS = string.ascii_uppercase  # option labels of the multiple-choice prompt
 VERIFIER_KINDS = ("verifier", "narrator", "base")  # local verifiers: adapter name, or the bare backbone
-CALIBRATIONS = ("cyclic", "prior", "none")  # how choose() removes position bias
+CALIBRATIONS = ("cyclic", "prior", "none")  # how multiple-choice choose() removes position bias
+CHOICE_METHODS = ("mcq", "judge")  # choose() by option-label likelihood, or by per-candidate judgement
 
 DEFAULT_PROMPTS = {
     "system": "You are a robot's planning assistant.",
@@ -50,13 +51,21 @@ class LoraSettings:
     alpha: int = 32
     dropout: float = 0.05
     targets: tuple[str, ...] = LORA_TARGETS
+    first_layer: int = 0  # adapt layers first_layer.. only: backward then stops there (cheaper on a CPU)
 
-    def peft_config(self, random_init: bool = False):
+    def peft_config(self, num_layers: int, random_init: bool = False):
         from peft import LoraConfig
 
+        layers = list(range(self.first_layer, num_layers)) if self.first_layer else None
         return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout,
                           target_modules=list(self.targets), task_type="CAUSAL_LM",
-                          init_lora_weights=not random_init)
+                          layers_to_transform=layers, init_lora_weights=not random_init)
+
+    @classmethod
+    def from_peft(cls, cfg) -> LoraSettings:
+        layers = cfg.layers_to_transform
+        return cls(cfg.r, cfg.lora_alpha, cfg.lora_dropout, tuple(sorted(cfg.target_modules)),
+                   min(layers) if layers else 0)
 
     def to_json(self) -> dict:
         return {**asdict(self), "targets": list(self.targets)}
@@ -80,7 +89,8 @@ def _check_options(task: str, narrations: Sequence[str]) -> None:
 class LatentLM(nn.Module):
     def __init__(self, model, tokenizer, latent_dim: int, n_latents: int = 16, prompts: dict | None = None,
                  verifier: str | ChatVerifier = "verifier", lora: LoraSettings | None = None,
-                 calibration: str = "cyclic", position_prior: dict[int, list[float]] | None = None):
+                 calibration: str = "cyclic", position_prior: dict[int, list[float]] | None = None,
+                 choice_method: str = "mcq"):
         super().__init__()
         self.model, self.tokenizer = model, tokenizer  # model: a peft PeftModel (or merged plain model)
         self.latent_dim, self.n_latents = latent_dim, n_latents
@@ -90,7 +100,8 @@ class LatentLM(nn.Module):
         p = model.get_input_embeddings().weight
         self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
         self.verifier = verifier
-        self.calibration = calibration
+        self.calibration, self.choice_method = calibration, choice_method
+        self.share_prefix = True  # run the prompts' common prefix once (off only to measure what it saves)
         self.position_prior = {int(k): list(v) for k, v in (position_prior or {}).items()}
         self.pad_id = tokenizer.pad_token_id
         self.stop_ids = sorted({tokenizer.eos_token_id, tokenizer.convert_tokens_to_ids("<|im_end|>")} - {None})
@@ -105,9 +116,10 @@ class LatentLM(nn.Module):
         from peft import get_peft_model
 
         lora = lora or LoraSettings()
-        peft_model = get_peft_model(model, lora.peft_config(random_init), adapter_name=adapters[0])
+        config = lora.peft_config(model.config.num_hidden_layers, random_init)
+        peft_model = get_peft_model(model, config, adapter_name=adapters[0])
         for name in adapters[1:]:
-            peft_model.add_adapter(name, lora.peft_config(random_init))
+            peft_model.add_adapter(name, lora.peft_config(model.config.num_hidden_layers, random_init))
         if "verifier" not in adapters and kw.get("verifier", "verifier") == "verifier":
             kw["verifier"] = "base"
         return cls(peft_model, tokenizer, latent_dim, lora=lora, **kw)
@@ -122,8 +134,7 @@ class LatentLM(nn.Module):
             peft_model.load_adapter(str(verifier_dir), adapter_name="verifier")
         elif kw.get("verifier", "verifier") == "verifier":
             raise ValueError("verifier: the verifier adapter is selected but no verifier adapter was given")
-        cfg = peft_model.peft_config["narrator"]
-        lora = LoraSettings(cfg.r, cfg.lora_alpha, cfg.lora_dropout, tuple(sorted(cfg.target_modules)))
+        lora = LoraSettings.from_peft(peft_model.peft_config["narrator"])
         lm = cls(peft_model.eval(), tokenizer, latent_dim, lora=lora, **kw)
         lm.load_projector(projector_path)
         return lm.eval()
@@ -256,7 +267,7 @@ class LatentLM(nn.Module):
         """Forward the prompts: their common prefix once (batch 1, expanded), the rest in one batch.
         Returns last-position logits [B,V], the cache, the attention mask and the last positions."""
         B = len(seqs)
-        skip = min(_common_prefix_len(seqs), min(len(s) for s in seqs) - 1)
+        skip = min(_common_prefix_len(seqs), min(len(s) for s in seqs) - 1) if self.share_prefix else 0
         if latent_starts is not None:
             skip = min(skip, min(latent_starts))  # soft tokens differ per row even where ids agree
         cache = DynamicCache()
@@ -318,16 +329,25 @@ class LatentLM(nn.Module):
         with self._inference("narrator"):
             return self._greedy([ids] * M, latents, [start] * M, max_new_tokens)
 
-    def choose_many(self, items: Sequence[tuple[str, Sequence[str]]],
-                    calibrate: str | None = None) -> list[torch.Tensor]:
-        """Per (task, narrations): probabilities over the candidates, from the option labels'
-        log-likelihood at the answer position. Position bias is calibrated by `calibrate`:
-        "cyclic" asks each request in all K cyclic orders (K rows, one batch) and averages each
-        candidate's label log-likelihood, which cancels any preference for a position exactly;
-        "prior" asks once and subtracts the per-position log-likelihood prior measured on a corpus
-        (measure_position_prior); "none" asks once. Default: self.calibration."""
+    def choose_many(self, items: Sequence[tuple[str, Sequence[str]]], calibrate: str | None = None,
+                    method: str | None = None) -> list[torch.Tensor]:
+        """Per (task, narrations): probabilities over the candidates.
+
+        method "mcq" (multiple choice): the option labels' log-likelihood at the answer position of
+        one prompt listing all candidates. Position bias is calibrated by `calibrate`: "cyclic" asks
+        each request in all K cyclic orders (K rows, one batch) and averages each candidate's label
+        log-likelihood, which cancels any preference for a position exactly; "prior" asks once and
+        subtracts the per-position prior measured on a corpus (measure_position_prior); "none" asks
+        once. method "judge": each candidate's judged log-odds of success (K rows, one batch),
+        softmax-normalised; no position exists to be biased. Defaults: self.choice_method,
+        self.calibration."""
         if isinstance(self.verifier, ChatVerifier):
             return self.verifier.choose_many(items)
+        method = method or self.choice_method
+        if method == "judge":
+            return [self.choice_from_judgement(p) for p in self.judge_many(items)]
+        if method != "mcq":
+            raise ValueError(f"method: {method!r} is not one of {CHOICE_METHODS}")
         mode = calibrate or self.calibration
         if mode not in CALIBRATIONS:
             raise ValueError(f"calibrate: {mode!r} is not one of {CALIBRATIONS}")
@@ -359,8 +379,15 @@ class LatentLM(nn.Module):
                     counts[r] += 1
         return [(s / c).softmax(-1) for s, c in zip(scores, counts, strict=True)]
 
-    def choose(self, task: str, narrations: Sequence[str], calibrate: str | None = None) -> torch.Tensor:
-        return self.choose_many([(task, narrations)], calibrate)[0]
+    @staticmethod
+    def choice_from_judgement(p_success: torch.Tensor) -> torch.Tensor:
+        """The "judge" method's choice distribution from judge() output: softmax of the log-odds (a
+        caller that already judged the candidates need not run choose again)."""
+        return p_success.clamp(1e-6, 1 - 1e-6).logit().softmax(-1)
+
+    def choose(self, task: str, narrations: Sequence[str], calibrate: str | None = None,
+               method: str | None = None) -> torch.Tensor:
+        return self.choose_many([(task, narrations)], calibrate, method)[0]
 
     def measure_position_prior(self, items: Sequence[tuple[str, Sequence[str]]]) -> dict[int, list[float]]:
         """Mean label log-likelihood per position, per K, over items whose right answers sit at

@@ -11,7 +11,6 @@ is copied into the bundle; without one the bundle's verifier is the zero-shot ba
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -20,7 +19,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from models.backbone import DEFAULT_BACKBONE, load_backbone
+from models.backbone import DEFAULT_BACKBONE, load_backbone, sha256_file
 from models.bundle import Bundle
 from models.data import DataFileError
 from models.latent_lm import LatentLM, LoraSettings
@@ -57,7 +56,8 @@ def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
 
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 4e-4, projector_lr: float = 1e-3,
-          oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None) -> dict:
+          oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
+          choice_method: str = "judge") -> dict:
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -129,25 +129,18 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         for k, v in best_state.items():
             params[k].copy_(v)
     lm.eval()
-    verifier_spec = {"kind": "base", "calibration": "cyclic"}
+    verifier_spec = {"kind": "base", "choice_method": "mcq", "calibration": "cyclic"}  # zero-shot: no judge skill
     if verifier is not None:
         lm.model.load_adapter(str(verifier), adapter_name="verifier")
-        verifier_spec = {"kind": "verifier", "calibration": "cyclic", "position_prior": meta["position_prior"]}
-    info = {"data": str(data), "data_sha256": _sha256(data), "world_model": str(world_model), "oracle": oracle,
+        verifier_spec = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
+                         "position_prior": meta["position_prior"]}
+    info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
             "seed": seed, "epochs_run": len(history), "steps": step, "stopped": stopped, "batch": batch, "lr": lr,
             "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
     Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
                  action_horizon=int(train_set.extra.get("horizon", 64)), verifier=verifier_spec, extra=info)
     return info
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -161,6 +154,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=4e-4, help="LoRA learning rate")
     p.add_argument("--projector-lr", type=float, default=1e-3)
+    p.add_argument("--choice-method", choices=["judge", "mcq"], default="judge",
+                   help="how the bundle's trained verifier chooses: per-candidate judgement or multiple choice")
     p.add_argument("--oracle", action="store_true", help="train on posterior latents of the real frames (ablation)")
     p.add_argument("--name", help="bundle name (default: <task>-narrator)")
     p.add_argument("--seed", type=int, default=0)
@@ -173,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     try:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
-                     args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name)
+                     args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
+                     args.choice_method)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

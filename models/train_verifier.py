@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, load_backbone
-from models.evaluate import choice_report
+from models.evaluate import choice_report, judge_report
 from models.latent_lm import LatentLM, LoraSettings
 from models.verifier_corpus import choice_items, judge_items
 
@@ -36,17 +36,25 @@ def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
 
 
 def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, max_steps: int | None = None,
-          lr: float = 4e-4, choice_per_batch: int = 3, judge_per_batch: int = 3, val_every: int = 40,
-          n_val: int = 48, n_prior: int = 120, seed: int = 0, device: str | None = None) -> dict:
+          lr: float = 1e-3, choice_per_batch: int = 1, judge_per_batch: int = 6, val_every: int = 30,
+          n_val: int = 32, n_prior: int = 60, first_layer: int | None = None, seed: int = 0,
+          device: str | None = None) -> dict:
+    """Judge items dominate the mix: a judge item costs half a choice item and the judgement is what
+    the default choose() method reads (SmolLM2-135M learns it within ~40 steps, while binding option
+    letters to their contents takes far longer than a CPU session)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     random.seed(seed)
     model, tokenizer = load_backbone(backbone, device)
-    lm = LatentLM.create(model, tokenizer, latent_dim=1, adapters=("verifier",), lora=LoraSettings())
+    n_layers = model.config.num_hidden_layers
+    # LoRA on the upper half only: the backward pass stops there, 1.5x faster steps on a CPU
+    lora = LoraSettings(first_layer=n_layers // 2 if first_layer is None else first_layer)
+    lm = LatentLM.create(model, tokenizer, latent_dim=1, adapters=("verifier",), lora=lora)
     params = [p for p in lm.model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
-    val_items = list(choice_items("seen", n_val, seed + 1000))
+    val_choice = list(choice_items("seen", n_val, seed + 1000))
+    val_judge = list(judge_items("seen", n_val, seed + 1000))
     best_dir = out / "verifier_adapter"
     history, best = [], (-1.0, 0)
     deadline = time.time() + minutes * 60
@@ -56,12 +64,15 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
 
     def validate():
         nonlocal best
-        acc = choice_report(lm, val_items, calibrate="none")["accuracy"]
-        history.append({"step": step, "val_choice_accuracy": acc, "seconds": round(time.time() - t0, 1)})
-        if acc > best[0]:
-            best = (acc, step)
+        judge = judge_report(lm, val_judge)["accuracy"]
+        choice = choice_report(lm, val_choice, method="judge")["accuracy"]
+        history.append({"step": step, "val_judge_accuracy": judge, "val_choice_accuracy": choice,
+                        "seconds": round(time.time() - t0, 1)})
+        if (judge + choice) / 2 > best[0]:
+            best = ((judge + choice) / 2, step)
             lm.save_adapter("verifier", best_dir)
-        bar.write(f"step {step}: val choice accuracy {acc:.3f} (best {best[0]:.3f} @ {best[1]})")
+        bar.write(f"step {step}: val judge accuracy {judge:.3f}, choice (judge method) {choice:.3f}; "
+                  f"best mean {best[0]:.3f} @ {best[1]}")
 
     try:
         lm.train()
@@ -71,7 +82,7 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
             frac = min(1.0, (time.time() - t0) / (minutes * 60)) if max_steps is None else step / total
             for g in optimizer.param_groups:  # linear warm-up over 10 steps, then linear decay to 10%
                 g["lr"] = lr * min(1.0, (step + 1) / 10) * (1 - 0.9 * frac)
-            loss_c = lm.choice_loss([(c.task, c.narrations, c.good) for c in choices])
+            loss_c = lm.choice_loss([(c.task, c.narrations, c.good) for c in choices]) if choices else torch.tensor(0.)
             loss_j = lm.judge_loss([(j.task, j.narration, j.ok) for j in judges])
             loss = loss_c + loss_j
             optimizer.zero_grad(set_to_none=True)
@@ -91,7 +102,7 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
         bar.write("interrupted: keeping the best adapter so far")
     bar.close()
     lm.eval()
-    if not history or history[-1].get("step") != step or "val_choice_accuracy" not in history[-1]:
+    if not history or history[-1].get("step") != step or "val_judge_accuracy" not in history[-1]:
         validate()
     # the best adapter's weights back in, then what it prefers by position alone, for "prior" calibration
     from peft import set_peft_model_state_dict
@@ -103,7 +114,7 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
     (best_dir / META_FILE).write_text(json.dumps({"prompts": lm.prompts, "position_prior": prior}, indent=2))
     report = {"backbone": backbone, "steps": step, "train_seconds": round(time.time() - t0, 1), "lr": lr,
               "batch": {"choice": choice_per_batch, "judge": judge_per_batch}, "seed": seed,
-              "lora": lm.lora.to_json(), "best": {"val_choice_accuracy": best[0], "step": best[1]},
+              "lora": lm.lora.to_json(), "best": {"val_mean_accuracy": best[0], "step": best[1]},
               "position_prior": prior, "history": history}
     (out / "verifier_report.json").write_text(json.dumps(report, indent=2))
     return report
@@ -114,8 +125,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbone", default=DEFAULT_BACKBONE, help="built-in name or local HF model directory")
     p.add_argument("--minutes", type=float, default=15.0, help="training time budget")
     p.add_argument("--steps", type=int, help="stop after this many steps (default: the time budget decides)")
-    p.add_argument("--lr", type=float, default=4e-4)
-    p.add_argument("--val-items", type=int, default=48, help="validation items (seen phrasings)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--first-layer", type=int, help="adapt layers from this one up (default: the upper half)")
+    p.add_argument("--val-items", type=int, default=32, help="validation items of each kind (seen phrasings)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
@@ -124,8 +136,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.backbone, args.minutes, args.steps, args.lr, n_val=args.val_items,
-                   seed=args.seed, device=args.device)
-    print(f"{report['steps']} steps; best validation choice accuracy {report['best']['val_choice_accuracy']:.3f}; "
+                   first_layer=args.first_layer, seed=args.seed, device=args.device)
+    print(f"{report['steps']} steps; best mean validation accuracy {report['best']['val_mean_accuracy']:.3f}; "
           f"wrote {args.out}/verifier_adapter and verifier_report.json "
           f"(evaluate: forewarn eval choice --verifier-adapter {args.out}/verifier_adapter)")
     return 0

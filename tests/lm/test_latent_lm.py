@@ -131,3 +131,30 @@ def test_choose_on_real_smollm2_is_a_distribution_that_depends_on_the_task(smoll
         assert p.shape == (3,) and (p > 0).all()
         torch.testing.assert_close(p.sum(), torch.tensor(1.0))
     assert (serve - oily).abs().max() > 1e-3
+
+
+def test_eval_latency_times_every_lm_stage_and_the_generate_baseline(tiny_bundle, tmp_path):
+    import argparse
+    import json
+
+    from models import evaluate
+
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    out = tmp_path / "latency.json"
+    args = parser.parse_args(["latency", "--bundle", str(tiny_bundle), "--k", "3", "--tokens", "4", "--repeats", "1",
+                              "--device", "cpu", "--json", str(out)])
+    assert evaluate.run(args) == 0
+    result = json.loads(out.read_text())
+    for key in ("narrate_s", "narrate_without_shared_prefix_s", "narrate_generate_baseline_s", "choose_cyclic_s",
+                "choose_one_pass_s", "judge_s"):
+        assert result[key] > 0, key
+
+
+def test_judge_method_choice_is_the_softmax_of_the_judged_log_odds(tiny_lm):
+    task = "Please pick up the fork and place it in the bowl while maintaining the sanitation for eating"
+    p = tiny_lm.judge(task, NARRATIONS)
+    q = tiny_lm.choose(task, NARRATIONS, method="judge")
+    torch.testing.assert_close(q, torch.softmax(torch.log(p) - torch.log1p(-p), -1), rtol=0, atol=1e-5)
+    # one candidate's judgement does not depend on where it is listed
+    torch.testing.assert_close(tiny_lm.choose(task, NARRATIONS[::-1], method="judge"), q.flip(0), rtol=0, atol=1e-5)
