@@ -122,4 +122,4 @@ def run(args: argparse.Namespace) -> int:
     log.info("serving %s on http://%s:%d (zenoh %s)", settings.bundle, settings.host, settings.port,
              settings.zenoh_listen if settings.zenoh else "off")
     server.run()
-    return 1 if engine.state == "failed" else 0
+    return 1 if engine.error is not None else 0  # close() leaves state "stopped", the error stays
