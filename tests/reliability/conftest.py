@@ -87,15 +87,15 @@ def zsession(server):
 
 @pytest.fixture(scope="session")
 def tls_certs(tmp_path_factory) -> Path:
-    """Two throw-away CAs ("ca", "rogue-ca") and a certificate for 127.0.0.1/localhost signed by each
-    ("router" by ca, "rogue" by rogue-ca), made with the openssl CLI (OpenSSL 3: -CA signs in one step)."""
+    """Two throw-away CAs ("ca", "rogue-ca") and certificates for 127.0.0.1/localhost: "router" and
+    "robot" signed by ca, "rogue" by rogue-ca; made with the openssl CLI (OpenSSL 3: -CA signs in one step)."""
     import subprocess
 
     d = tmp_path_factory.mktemp("tls")
     key = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-days", "2"]
-    for name, signer in (("ca", None), ("rogue-ca", None), ("router", "ca"), ("rogue", "rogue-ca")):
-        sign = ["-CA", f"{signer}.pem", "-CAkey", f"{signer}.key",
-                "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"] if signer else []
+    for name, signer in (("ca", None), ("rogue-ca", None), ("router", "ca"), ("robot", "ca"), ("rogue", "rogue-ca")):
+        sign = ["-CA", f"{signer}.pem", "-CAkey", f"{signer}.key", "-addext", "basicConstraints=critical,CA:FALSE",
+                "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"] if signer else []  # a leaf, not a CA
         subprocess.run(["openssl", "req", "-x509", *key, "-keyout", f"{name}.key", "-out", f"{name}.pem",
                         "-subj", f"/CN={name}", *sign], cwd=d, check=True, capture_output=True, timeout=30)
     return d
