@@ -82,3 +82,14 @@ def test_bad_generation_arguments_are_refused(tmp_path):
         generate("cup", 3, tmp_path / "x.hdf5", demos=5, progress=False)
     with pytest.raises(ValueError, match="task: unknown task 'bag'"):
         generate("bag", 3, tmp_path / "x.hdf5", progress=False)
+
+
+def test_render_draws_an_episode_of_a_dataset_file(cup_file, tmp_path, capsys):
+    from service.cli import main as forewarn
+
+    out = tmp_path / "demo1.png"
+    assert forewarn(["sim", "render", "--from", str(cup_file[0]), "--episode", "1", "--out", str(out)]) == 0
+    narration = json.loads(h5py.File(cup_file[0])["data/demo_1"].attrs["segments"])[0]["narration"]
+    assert narration in capsys.readouterr().out and out.stat().st_size > 1000
+    assert forewarn(["sim", "render", "--from", str(cup_file[0]), "--episode", "99", "--out", str(out)]) == 2
+    assert "has no group data/demo_99" in capsys.readouterr().err
