@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,13 +28,14 @@ class Choice:
     info: dict = field(default_factory=dict)
 
 
-class Chooser:
+class Chooser(ABC):
     name: str
 
+    @abstractmethod
     def choose(self, env, phase: str, plans: np.ndarray, spec: TaskSpec, rng: np.random.Generator) -> Choice:
-        raise NotImplementedError
+        """Which plan to execute, given the N sampled plans at the current state."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - an optional hook: only a service client holds connections
         """Release connections (a service client's zenoh session keeps the process alive otherwise)."""
 
 

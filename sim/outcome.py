@@ -1,5 +1,5 @@
-"""Outcome fields: the typed vocabulary a task's outcome reader produces and task specs test, plus the
-per-step tracker that follows a plan's execution and the helper that picks one of several phrasings."""
+"""Outcome fields: the typed vocabulary a task's outcome reader produces and task specs test, and the
+helpers that word narrations (one of several phrasings, lengths in cm)."""
 
 from __future__ import annotations
 
@@ -30,11 +30,3 @@ def phrase(templates: list[str], rng: np.random.Generator, **values) -> str:
 
 def cm(metres: float) -> int:
     return max(0, round(metres * 100))
-
-
-class Tracker:
-    """Accumulates what only shows during execution (e.g. the highest lift, a finger ever inside the cup).
-    Tasks subclass it; `update` runs after every control step."""
-
-    def update(self, env) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
