@@ -17,7 +17,7 @@ import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.responses import HTMLResponse, Response
 from forewarn_client import codec
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.datastructures import MutableHeaders
@@ -293,7 +293,7 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
         if p is None:
             return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
         doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
-        return JSONResponse(doc, status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
+        return Response(codec.encode_json(doc), status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
     async def metrics():
@@ -310,7 +310,7 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
              responses=_responses(None, 401), openapi_extra=AUTH_DOC)
     async def stats(request: Request):
         _check_auth(request)
-        return JSONResponse(engine.metrics.snapshot())
+        return Response(codec.encode_json(engine.metrics.snapshot()), media_type=codec.JSON)
 
     @app.get("/dashboard", summary="live latency page", response_class=HTMLResponse)
     async def dashboard():

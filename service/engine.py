@@ -84,6 +84,8 @@ class Engine:
             self.fail(f"{type(e).__name__}: {e}")
             raise
         self.pipeline = pipeline
+        if self.state != "loading":  # shut down while loading: stay down
+            return
         for target, name in ((self._work, "forewarn-engine"), (self._reap, "forewarn-deadlines")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -238,8 +240,11 @@ class Engine:
             results = self.pipeline.run([(j.endpoint, j.request) for j in jobs])
         except Exception as e:
             log.exception("batch of %d failed", len(jobs))
-            for job in jobs:
-                self._finish(job, error=Problem(500, "internal-error", f"model error: {type(e).__name__}: {e}"))
+            if len(jobs) > 1:  # one request must not fail its batch-mates: run each alone
+                for job in jobs:
+                    self._compute([job])
+                return
+            self._finish(jobs[0], error=Problem(500, "internal-error", f"model error: {type(e).__name__}: {e}"))
             return
         finally:
             self.metrics.set_state(inflight=0)

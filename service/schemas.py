@@ -8,6 +8,7 @@ from typing import Annotated, Any
 
 import numpy as np
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -105,6 +106,15 @@ def _task_field():
     return Field(min_length=1, description="the task description the plan must fulfil")
 
 
+def _utf8(v: str) -> str:
+    """JSON may carry lone surrogates ("\\ud800"), which no tokenizer or UTF-8 encoder takes."""
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise PydanticCustomError("utf8", "must be valid Unicode (no lone surrogates)") from e
+    return v
+
+
 class _Task(_Request):
     task: StrictStr = _task_field()
 
@@ -113,7 +123,7 @@ class _Task(_Request):
     def _not_blank(cls, v: str) -> str:
         if not v.strip():
             raise PydanticCustomError("blank", "must not be blank")
-        return v
+        return _utf8(v)
 
 
 class SteerRequest(_Task):
@@ -132,8 +142,8 @@ class NarrateRequest(_Request):
 class VerifyRequest(_Task):
     observation: Observation | None = None
     plans: Plans | None = None
-    narrations: list[StrictStr] | None = Field(None, min_length=1,
-                                               description="judge these instead of imagining plans")
+    narrations: list[Annotated[StrictStr, AfterValidator(_utf8)]] | None = Field(
+        None, min_length=1, description="judge these instead of imagining plans")
 
     @model_validator(mode="after")
     def _one_source(self) -> VerifyRequest:

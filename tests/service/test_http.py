@@ -233,6 +233,15 @@ def test_verify_needs_exactly_one_source(server, body, loc):
     assert_problem(post(server.url, "/verify", body), 422, loc)
 
 
+def test_lone_surrogates_in_json_strings_get_422(server, rng, make):
+    text = codec.encode_json(make.steer(rng, n=2, task="TASK")).replace(b'"TASK"', b'"pick \\ud800 up"')
+    r = httpx.post(f"{server.url}/steer", content=text, headers={"Content-Type": codec.JSON})
+    assert_problem(r, 422, ["body", "task"])
+    r = httpx.post(f"{server.url}/verify", content=b'{"task": "t", "narrations": ["ok", "\\udfff"]}',
+                   headers={"Content-Type": codec.JSON})
+    assert_problem(r, 422, ["body", "narrations", 1])
+
+
 def test_undecodable_bodies_get_422(server):
     r = httpx.post(f"{server.url}/steer", content=b"\x93\x01", headers={"Content-Type": codec.MSGPACK})
     assert_problem(r, 422, ["body"])
