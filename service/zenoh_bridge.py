@@ -5,7 +5,9 @@
                                               problem JSON of the HTTP API
   P/robots/<robot_id>/steer/request -> P/robots/<robot_id>/steer/result
                                               pub/sub; per robot one request runs, the newest waiting
-                                              one replaces older waiting ones
+                                              one replaces older waiting ones; every replica hears the
+                                              request, the one that owns the robot (rendezvous hash over
+                                              the live replicas' tokens) answers it
   P/servers/<server_id>                       liveliness token: clients discover replicas, fail over
   P/servers/<server_id>/stats                 periodic JSON stats for dashboards
 
@@ -15,6 +17,7 @@ small thread pool when the engine's future completes.
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import json
 import logging
@@ -71,6 +74,7 @@ class ZenohBridge:
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="forewarn-zenoh-reply")
         self._robots: dict[str, _Robot] = {}
         self._robots_lock = threading.Lock()
+        self._replicas = {self.server_id}  # live server ids, from the liveliness tokens
         self._stop = threading.Event()
         self._stats_thread: threading.Thread | None = None
 
@@ -90,6 +94,8 @@ class ZenohBridge:
             self._declared.append(self.session.declare_subscriber(f"{self.prefix}/robots/*/steer/request",
                                                                   self._on_robot_request))
             self._declared.append(self.session.liveliness().declare_token(f"{self.prefix}/servers/{self.server_id}"))
+            self._declared.append(self.session.liveliness().declare_subscriber(
+                f"{self.prefix}/servers/*", self._on_replica, history=True))
         except Exception as e:
             self.state, self.error = "failed", f"{type(e).__name__}: {e}"
             log.error("zenoh bridge failed to start: %s", self.error)
@@ -205,10 +211,24 @@ class ZenohBridge:
         self.engine.metrics.observe_request(endpoint, p.status, "zenoh", time.perf_counter() - received)
 
     # ------------------------------------------------------------ pub/sub
+    def _on_replica(self, sample: zenoh.Sample) -> None:
+        server = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._replicas = self._replicas | {server}
+        elif server != self.server_id:
+            self._replicas = self._replicas - {server}
+
+    def _owns(self, robot: str) -> bool:
+        """Rendezvous hashing: every replica computes the same owner from the same tokens, so a robot's
+        request, which all of them hear, gets one answer; a robot moves only when its owner leaves."""
+        return max(self._replicas, key=lambda s: hashlib.sha256(f"{robot}/{s}".encode()).digest()) == self.server_id
+
     def _on_robot_request(self, sample: zenoh.Sample) -> None:
         received = time.perf_counter()
         key = str(sample.key_expr)
         robot = key.split("/")[-3]
+        if not self._owns(robot):
+            return
         result_key = f"{self.prefix}/robots/{robot}/steer/result"
         try:
             job = self._job("steer", sample.payload.to_bytes(), self._content_type(sample.encoding),
