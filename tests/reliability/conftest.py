@@ -3,7 +3,7 @@ replica can be killed, restarted on its ports and have its memory read), over on
 
 Servers: `server` (API key, zenoh on a loopback port, a small queue and 2 s read timeout) for the
 fuzzing, corpus, load and security tests; `fleet` (two zenoh replicas, and one server whose zenoh
-router is unreachable) for the fault tests."""
+router is unreachable) for the fault tests. All that a session needs start together (`launched`)."""
 
 from __future__ import annotations
 
@@ -53,12 +53,39 @@ def logs(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def server(bundle_dir, logs):
-    srv = ServerProcess(bundle_dir, server_id="rel-main", zenoh=True, settings=SERVER_SETTINGS, log_dir=logs).start()
+def launched(request, bundle_dir, logs):
+    """Every server process that this session's tests use, started at once so that their start-ups
+    (imports, bundle load, warm-up) overlap: "rel-main" for `server`; for `fleet`, replicas "rel-a"
+    and "rel-b" on zenoh and "rel-lonely" in zenoh client mode towards a router that nobody runs."""
+    wanted = {name for item in request.session.items for name in item.fixturenames}
+    base = {k: SERVER_SETTINGS[k] for k in ("default_k", "narration_tokens", "max_plans")}
+    servers = {}
+    if "server" in wanted:
+        servers["main"] = ServerProcess(bundle_dir, server_id="rel-main", zenoh=True, settings=SERVER_SETTINGS,
+                                        log_dir=logs)
+    if "fleet" in wanted:
+        servers["a"] = ServerProcess(bundle_dir, server_id="rel-a", zenoh=True, settings=base, log_dir=logs)
+        servers["b"] = ServerProcess(bundle_dir, server_id="rel-b", zenoh=True, settings=base, log_dir=logs)
+        servers["lonely"] = ServerProcess(bundle_dir, server_id="rel-lonely", zenoh=True, zenoh_mode="client",
+                                          zenoh_connect=(f"tcp/127.0.0.1:{free_port()}",), settings=base,
+                                          log_dir=logs)
     try:
-        yield srv.wait_ready()
+        for srv in servers.values():
+            srv.start()
+        yield servers
     finally:
-        srv.stop()
+        for srv in servers.values():
+            srv.stop()
+
+
+@pytest.fixture(scope="session")
+def server(launched):
+    return launched["main"].wait_ready()
+
+
+@pytest.fixture(scope="session")
+def fleet(launched) -> dict[str, ServerProcess]:
+    return {name: launched[name].wait_ready() for name in ("a", "b", "lonely")}
 
 
 @pytest.fixture(scope="session")
@@ -99,25 +126,3 @@ def tls_certs(tmp_path_factory) -> Path:
         subprocess.run(["openssl", "req", "-x509", *key, "-keyout", f"{name}.key", "-out", f"{name}.pem",
                         "-subj", f"/CN={name}", *sign], cwd=d, check=True, capture_output=True, timeout=30)
     return d
-
-
-@pytest.fixture(scope="session")
-def fleet(bundle_dir, logs):
-    """Started together, so that their start-up overlaps: replicas "rel-a" and "rel-b" on zenoh, and
-    "rel-lonely" in zenoh client mode towards a router that nobody runs."""
-    base = {k: SERVER_SETTINGS[k] for k in ("default_k", "narration_tokens", "max_plans")}
-    servers = {
-        "a": ServerProcess(bundle_dir, server_id="rel-a", zenoh=True, settings=base, log_dir=logs),
-        "b": ServerProcess(bundle_dir, server_id="rel-b", zenoh=True, settings=base, log_dir=logs),
-        "lonely": ServerProcess(bundle_dir, server_id="rel-lonely", zenoh=True, zenoh_mode="client",
-                                zenoh_connect=(f"tcp/127.0.0.1:{free_port()}",), settings=base, log_dir=logs),
-    }
-    for s in servers.values():
-        s.start()
-    try:
-        for s in servers.values():
-            s.wait_ready()
-        yield servers
-    finally:
-        for s in servers.values():
-            s.stop()

@@ -45,6 +45,28 @@ def steer_until(client: Client, body: dict, until: float, log: list, stop: threa
             log.append((t0, time.monotonic() - t0, e))
 
 
+def test_with_two_replicas_a_pubsub_request_gets_exactly_one_result(fleet, steer):
+    """Both replicas subscribe to P/robots/*/steer/request; a robot's request must still be answered
+    once, not once per replica."""
+    client = zenoh_client(fleet["a"].zenoh_endpoint, fleet["b"].zenoh_endpoint)
+    results: list[str] = []
+    try:
+        assert client.wait_for_servers(2, 15) == ["rel-a", "rel-b"]
+        client.on_steer_result("arm-d", lambda result, error: results.append(result["request_id"] if error is None
+                                                                              else f"error {error}"))
+        time.sleep(0.5)
+        for i in range(3):  # one at a time, so that none is superseded by a newer one
+            client.publish_steer("arm-d", steer["task"], steer["observation"], steer["plans"], k=2,
+                                 request_id=f"arm-d.{i}")
+            end = time.monotonic() + 20
+            while f"arm-d.{i}" not in results and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(1.0)  # a second answer would arrive by now
+        assert results == ["arm-d.0", "arm-d.1", "arm-d.2"], results
+    finally:
+        client.close()
+
+
 def test_killed_replica_under_load_every_request_answered_within_its_budget(fleet, steer):
     a, b = fleet["a"], fleet["b"]
     clients = [zenoh_client(a.zenoh_endpoint, b.zenoh_endpoint) for _ in range(4)]
@@ -75,16 +97,14 @@ def test_killed_replica_under_load_every_request_answered_within_its_budget(flee
 
 
 def test_server_restarted_while_clients_stream_they_pick_up_again(fleet, steer):
-    a = fleet["a"]
-    if a.proc.poll() is not None:  # killed by the test before
-        a.start().wait_ready()
+    replica = fleet["b"]  # rel-a may lie dead from the test before
     results: list[tuple[float, str]] = []
     http_log: list = []
     stop = threading.Event()
-    z = zenoh_client(a.zenoh_endpoint)
-    http = Client(a.url, timeout_s=TIMEOUT_S, retries=1, backoff_s=BACKOFF_S, encoding="msgpack")
+    z = zenoh_client(replica.zenoh_endpoint)
+    http = Client(replica.url, timeout_s=TIMEOUT_S, retries=1, backoff_s=BACKOFF_S, encoding="msgpack")
     try:
-        assert z.wait_for_servers(1, 15) == ["rel-a"]
+        assert z.wait_for_servers(1, 15) == ["rel-b"]
         z.on_steer_result("arm-r", lambda result, error: results.append((time.monotonic(), result["request_id"]))
                           if error is None else None)
         time.sleep(0.3)
@@ -102,11 +122,11 @@ def test_server_restarted_while_clients_stream_they_pick_up_again(fleet, steer):
         http_thread.start()
         time.sleep(2.5)
         assert results and http_log, "nothing answered before the restart"
-        drained = a.log().count("Application shutdown complete")
+        drained = replica.log().count("Application shutdown complete")
         # SIGTERM: a graceful drain, as in a rolling restart (uvicorn re-raises the signal once it is done)
-        assert a.stop() in (0, -signal.SIGTERM)
-        assert a.log().count("Application shutdown complete") == drained + 1
-        a.start().wait_ready()
+        assert replica.stop() in (0, -signal.SIGTERM)
+        assert replica.log().count("Application shutdown complete") == drained + 1
+        replica.start().wait_ready()
         back = time.monotonic()
         end = back + 20
         while time.monotonic() < end and not (any(t > back for t, _ in results)
