@@ -6,7 +6,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: install test lint serve openapi bench clean
+.PHONY: install test lint serve demo openapi bench clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml
 	python3 -m venv $(VENV)
@@ -26,8 +26,15 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest
 
+# BUNDLE selects another bundle: `make serve BUNDLE=bundles/fork` or a directory of your own
+BUNDLE ?= bundles/cup
 serve: $(STAMP)
-	$(VENV)/bin/forewarn serve
+	$(VENV)/bin/forewarn serve --bundle $(BUNDLE)
+
+# closed-loop trials of the simulated robot against a running `make serve` (in another terminal)
+SERVER ?= http://127.0.0.1:8000
+demo: $(STAMP)
+	$(PY) -m sim.demo --server $(SERVER) --bundle $(BUNDLE)
 
 openapi: $(STAMP)
 	$(VENV)/bin/forewarn openapi > openapi.yaml

@@ -12,7 +12,8 @@ from sim.tasks import task_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="sim_command", required=True, metavar="{generate,evaluate,render,specs}")
+    sub = parser.add_subparsers(dest="sim_command", required=True,
+                                metavar="{generate,evaluate,render,specs,train-classifier}")
 
     def scene_args(p):
         p.add_argument("--task", choices=task_names(), default="cup")
@@ -33,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e = sub.add_parser("evaluate", help="closed-loop success rate of a chooser under a task spec")
     scene_args(e)
     e.add_argument("--spec", default=None, help="shipped spec name or a JSON file (default: the task's training spec)")
-    e.add_argument("--steer", default="base", help="base | oracle | http(s)://HOST:PORT | zenoh[:ENDPOINT]")
+    e.add_argument("--steer", default="base",
+                   help="base | oracle | classifier:DIR | http(s)://HOST:PORT | zenoh[:ENDPOINT]")
     e.add_argument("--trials", type=int, default=20)
     e.add_argument("--samples", type=int, default=100, help="plans sampled from the base policy per decision")
     e.add_argument("--k", type=int, default=6, help="modes the steering service aggregates the plans into")
@@ -49,13 +51,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--scale", type=int, default=3)
     r.add_argument("--out", type=Path, default=Path("episode.png"))
 
+    c = sub.add_parser("train-classifier", help="train the Classifier-Dyn-Latent baseline on a spec's labels")
+    c.add_argument("--data", type=Path, required=True)
+    c.add_argument("--world-model", type=Path, required=True, help="world model directory (or a bundle)")
+    c.add_argument("--spec", required=True, help="shipped spec name or a JSON file (the training description)")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--epochs", type=int, default=60)
+    c.add_argument("--seed", type=int, default=0)
+
     s = sub.add_parser("specs", help="list the shipped task specs, or check spec files")
     s.add_argument("files", nargs="*", type=Path, help="spec JSON files to check")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        commands = {"generate": _generate, "evaluate": _evaluate, "render": _render, "specs": _specs}
+        commands = {"generate": _generate, "evaluate": _evaluate, "render": _render, "specs": _specs,
+                    "train-classifier": _train_classifier}
         return commands[args.sim_command](args)
     except ValueError as e:  # bad input: SpecError, bad weights or scene keys, bad files
         print(f"error: {e}", file=sys.stderr)
@@ -100,13 +111,22 @@ def _evaluate(args) -> int:
                           policy=policy, env=env, progress=not args.quiet)
     finally:
         chooser.close()
-    steer_name = args.steer if args.steer in ("base", "oracle") else "service"
+    steer_name = args.steer.split(":")[0] if args.steer.startswith(("base", "oracle", "classifier")) else "service"
     out = args.out or Path("runs/sim_eval") / f"{args.task}_{spec.name}_{steer_name}_s{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     lo, hi = result["ci95"]
     print(f"{args.task} | {spec.name} ({spec.split}) | steer={args.steer}: success {result['successes']}/"
           f"{result['trials']} = {result['success_rate']:.2f} (95% Wilson CI {lo:.2f}-{hi:.2f}); wrote {out}")
+    return 0
+
+
+def _train_classifier(args) -> int:
+    from sim.classifier_baseline import describe, train
+    from sim.spec import load_spec
+
+    report = train(args.data, args.world_model, load_spec(args.spec), args.out, args.epochs, args.seed)
+    print(f"{describe(report)}; wrote {args.out}")
     return 0
 
 

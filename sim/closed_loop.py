@@ -106,6 +106,10 @@ def make_chooser(steer: str, k: int = 6) -> Chooser:
         return BaseChooser()
     if steer == "oracle":
         return OracleChooser()
+    if steer.startswith("classifier:"):
+        from sim.classifier_baseline import ClassifierChooser
+
+        return ClassifierChooser(steer.partition(":")[2], k=k)
     return ServiceChooser(steer, k=k)
 
 
