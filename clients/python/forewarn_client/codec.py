@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,17 +50,30 @@ def is_msgpack(content_type: str | None) -> bool:
 # ---------------------------------------------------------------- msgpack
 
 
-def _pack_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in WIRE_KINDS:
-            raise TypeError(f"refusing to encode array of dtype {obj.dtype} (only bool/int/uint/float)")
-        arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
-        return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot encode {type(obj).__name__}")
+def _wire_default(array: Callable[[np.ndarray], Any]) -> Callable[[Any], Any]:
+    """The encoder's fallback for what msgpack/JSON lack: arrays via `array`, numpy scalars and paths."""
+
+    def default(obj: Any) -> Any:
+        if isinstance(obj, np.ndarray):
+            if obj.dtype.kind not in WIRE_KINDS:
+                raise TypeError(f"refusing to encode array of dtype {obj.dtype} (only bool/int/uint/float)")
+            return array(obj)
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, Path):
+            return str(obj)
+        raise TypeError(f"cannot encode {type(obj).__name__}")
+
+    return default
+
+
+def _openpi_map(arr: np.ndarray) -> dict:
+    arr = arr if arr.flags.c_contiguous else arr.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
+    return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
+
+
+_pack_default = _wire_default(_openpi_map)
+_json_default = _wire_default(np.ndarray.tolist)
 
 
 def encode_msgpack(obj: Any) -> bytes:
@@ -170,18 +184,6 @@ def decode_msgpack(data: bytes) -> Any:
 
 
 # ---------------------------------------------------------------- JSON
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in WIRE_KINDS:
-            raise TypeError(f"refusing to encode array of dtype {obj.dtype}")
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
 def encode_json(obj: Any) -> bytes:
