@@ -116,13 +116,15 @@ def multimodal_request(info: dict, n: int, seed: int, task: str) -> dict:
 
 
 class ServeProcess:
-    def __init__(self, bundle: Path, threads: int, max_batch: int):
+    def __init__(self, bundle: Path, threads: int, max_batch: int, calibration: str | None):
         self.port, self.zport = free_port(), free_port()
         self.url, self.zenoh = f"http://127.0.0.1:{self.port}", f"tcp/127.0.0.1:{self.zport}"
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients" / "python")]),
                "FOREWARN_MAX_PLANS": "256", "FOREWARN_MAX_BATCH_CANDIDATES": str(6 * max_batch),
                "FOREWARN_QUEUE_SIZE": "256", "FOREWARN_MAX_DEADLINE_MS": "3600000",
                "FOREWARN_DEFAULT_DEADLINE_MS": "3600000"}  # big batches of a real LM on 2 cores take minutes
+        if calibration:
+            env["FOREWARN_CHOICE_CALIBRATION"] = calibration
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host", "127.0.0.1",
              "--port", str(self.port), "--zenoh-listen", self.zenoh, "--no-multicast", "--server-id", "bench",
@@ -260,6 +262,8 @@ def main() -> int:
     # one intra-op thread: on a shared 2-core machine a second one spins against other work and is
     # several times slower; raise it on a dedicated machine
     parser.add_argument("--threads", type=int, default=1, help="torch threads (server and baseline)")
+    parser.add_argument("--calibration", choices=("cyclic", "prior", "none"),
+                        help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
     parser.add_argument("--out", help="JSON output (default bench/results/service-<bundle>.json)")
     args = parser.parse_args()
@@ -275,7 +279,7 @@ def main() -> int:
 
     bundle_path, origin = pick_bundle(args)
     print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K=6", flush=True)
-    server = ServeProcess(bundle_path, args.threads, max_batch=max(concurrency))
+    server = ServeProcess(bundle_path, args.threads, max(concurrency), args.calibration)
     results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": 6,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
                      "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
@@ -284,6 +288,7 @@ def main() -> int:
         with Client(server.url, timeout_s=600) as probe:
             info = probe.info()
         results["bundle_id"] = info["bundle"]["id"]
+        results["choice_calibration"] = info["lm"]["choice_calibration"]
         body = multimodal_request(info, args.n, 0, "pick up the cup by its handle and keep it upright")
         transports = {}
         for name, make in (("http-json", lambda: Client(server.url, encoding="json", timeout_s=600)),
@@ -303,7 +308,7 @@ def main() -> int:
 
     print(f"  baseline (paper-style) x{args.baseline_reps} and the service pipeline in process ...", flush=True)
     bundle = Bundle.load(bundle_path, device="cpu")
-    pipeline = Pipeline(bundle, Settings(zenoh=False, max_plans=256))
+    pipeline = Pipeline(bundle, Settings(zenoh=False, max_plans=256, choice_calibration=args.calibration))
     pipeline.warm_up()
     parsed = validate_request("steer", body)
     paper, ours = [], []
@@ -332,7 +337,7 @@ def main() -> int:
         results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
 
     print_table(results)
-    name = results["bundle_id"].split("@")[0]
+    name = results["bundle_id"].split("@")[0] + (f"-{args.calibration}" if args.calibration else "")
     out = Path(args.out) if args.out else REPO / "bench" / "results" / f"service-{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
@@ -342,7 +347,7 @@ def main() -> int:
 
 def print_table(r: dict) -> None:
     print(f"\n/steer N={r['n']} -> K={r['k']}, bundle {r['bundle_id']} ({r['bundle_origin']}), "
-          f"{r['torch_threads']} torch threads")
+          f"{r['torch_threads']} torch threads, choice calibration {r['choice_calibration']}")
     head = f"{'transport':<14}{'e2e med':>9}{'e2e p95':>9}" + "".join(f"{s:>12}" for s in STAGES[:-1])
     print(head + "   (server stage medians, ms)")
     for name, t in r["transports"].items():

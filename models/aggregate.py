@@ -133,6 +133,7 @@ def dtw_kmeans(x: np.ndarray, k: int, seed: int = 0, max_iter: int = 30, dba_ite
     rng = np.random.default_rng(seed)
     centroids = _kmeans_pp(x, k, rng)
     labels = np.full(len(x), -1)
+    converged = False
     for _ in range(max_iter):
         sq = dtw_accumulate(pairwise_cost(x, centroids))[0].T  # [N,K] squared DTW distances
         new = sq.argmin(1)
@@ -142,12 +143,13 @@ def dtw_kmeans(x: np.ndarray, k: int, seed: int = 0, max_iter: int = 30, dba_ite
             centroids[empty] = x[worst]
             sq[worst] = INF
             sq[worst, empty] = 0
-        if np.array_equal(new, labels):
+        if converged := np.array_equal(new, labels):
             break
         labels = new
         for _ in range(dba_iter):
             centroids = _dba_step(x, centroids, labels)
-    sq = dtw_accumulate(pairwise_cost(x, centroids))[0].T
+    if not converged:  # the distances to the last centroids
+        sq = dtw_accumulate(pairwise_cost(x, centroids))[0].T
     return labels, centroids, float(sq[np.arange(len(x)), labels].sum())
 
 
