@@ -1,0 +1,168 @@
+"""The paper's steering and failure-monitor tables, measured in the simulator with a trained bundle.
+
+Steering: per task and spec (training and novel descriptions), closed-loop success of the base policy,
+FOREWARN (a real `forewarn serve` of the bundle, over HTTP), Classifier-Dyn-Latent and the oracle.
+Failure monitor: on the bundle's held-out test episodes, narrate the imagined latents of each recorded
+plan, judge it under each description, and compare with the spec's ground truth (accuracy, TPR, TNR).
+Writes bench/results/paper_tables_<task>.{json,md}.
+
+    python bench/paper_tables.py --task cup --bundle bundles/cup --classifier runs/cup/classifier --trials 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_service(bundle: Path, port: int) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host",
+                             "127.0.0.1", "--port", str(port), "--no-zenoh", "--log-format", "text",
+                             "--log-level", "WARNING"], env={**os.environ, "FOREWARN_MAX_PLANS": "256"})
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"forewarn serve exited with {proc.returncode}")
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        time.sleep(1)
+    proc.kill()
+    raise RuntimeError("forewarn serve did not become ready in 300 s")
+
+
+def steering(task: str, specs, choosers: dict[str, str], trials: int, seed: int) -> list[dict]:
+    from sim.closed_loop import evaluate, make_chooser
+
+    rows = []
+    for spec in specs:
+        for label, steer in choosers.items():
+            chooser = make_chooser(steer)
+            try:
+                r = evaluate(task, spec, chooser, trials=trials, seed=seed)
+            finally:
+                chooser.close()
+            rows.append({"spec": spec.name, "split": spec.split, "method": label, "trials": r["trials"],
+                         "successes": r["successes"], "success_rate": r["success_rate"], "ci95": r["ci95"],
+                         "seconds": r["seconds"]})
+            print(f"{spec.name:18} {label:26} {r['successes']:3d}/{r['trials']} = {r['success_rate']:.2f} "
+                  f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]", flush=True)
+    return rows
+
+
+def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> list[dict]:
+    import torch
+
+    from models.bundle import Bundle
+    from models.data import load_episodes
+    from models.vqa import build_vqa
+    from sim.classifier_baseline import success_labels
+
+    bundle = Bundle.load(bundle_dir)
+    split_seed = int(bundle.manifest.get("training", {}).get("seed", 0))
+    test = build_vqa(data, bundle.world_model, seed=split_seed)["test"]
+    episodes = {e.name: e for e in load_episodes(data, list(bundle.world_model.cfg.cameras))}
+    narrations = []
+    with torch.no_grad():
+        for i in range(0, len(test), 8):
+            narrations += bundle.lm.narrate(test.latents[i:i + 8])
+    rows = []
+    for spec in specs:
+        labels, seen = [], {}
+        for name in test.episodes:  # windows of one episode come in segment order
+            idx = seen.get(name, 0)
+            labels.append(success_labels([episodes[name]], spec)[idx])
+            seen[name] = idx + 1
+        p = torch.cat([bundle.lm.judge(spec.description, narrations[i:i + 8]) for i in range(0, len(narrations), 8)])
+        pred = (p >= threshold).long().tolist()
+        tp = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 1)
+        tn = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 0)
+        pos, neg = sum(labels), len(labels) - sum(labels)
+        rows.append({"spec": spec.name, "split": spec.split, "windows": len(labels), "positives": pos,
+                     "accuracy": (tp + tn) / len(labels), "tpr": tp / pos if pos else None,
+                     "tnr": tn / neg if neg else None})
+        print(f"monitor {spec.name:18} acc {rows[-1]['accuracy']:.2f} TPR {rows[-1]['tpr']} TNR {rows[-1]['tnr']}")
+    return rows
+
+
+def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: dict) -> str:
+    methods = list(dict.fromkeys(r["method"] for r in steer_rows))
+    specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
+    header = " | ".join(f"{s} ({sp})" for s, sp in specs)
+    out = [f"# {task}: steering success ({meta['trials']} trials per cell, seed {meta['seed']}, "
+           f"N={meta['samples']} plans -> K=6)", "", f"| method | {header} |", "|---" * (len(specs) + 1) + "|"]
+    for m in methods:
+        cells = []
+        for s, _ in specs:
+            r = next(r for r in steer_rows if r["method"] == m and r["spec"] == s)
+            lo, hi = r["ci95"]
+            cells.append(f"{r['success_rate']:.2f} ({r['successes']}/{r['trials']}; {lo:.2f}-{hi:.2f})")
+        out.append(f"| {m} | " + " | ".join(cells) + " |")
+    out += ["", "# failure monitor (held-out test episodes, narrations from imagined latents)", "",
+            "| spec | windows | positives | accuracy | TPR | TNR |", "|---|---|---|---|---|---|"]
+    for r in monitor_rows:
+        f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+        out.append(f"| {r['spec']} ({r['split']}) | {r['windows']} | {r['positives']} | {f(r['accuracy'])} | "
+                   f"{f(r['tpr'])} | {f(r['tnr'])} |")
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="cup")
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--data", type=Path, help="dataset for the failure monitor (default data/<task>.hdf5)")
+    p.add_argument("--classifier", type=Path, help="Classifier-Dyn-Latent directory (sim train-classifier)")
+    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threshold", type=float, default=0.5, help="judge p_success >= this is 'acceptable'")
+    p.add_argument("--skip-monitor", action="store_true")
+    args = p.parse_args()
+
+    from sim.spec import shipped_specs
+
+    specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
+    port = free_port()
+    service = start_service(args.bundle, port)
+    try:
+        choosers = {"base policy": "base", "FOREWARN": f"http://127.0.0.1:{port}"}
+        if args.classifier:
+            choosers["Classifier-Dyn-Latent"] = f"classifier:{args.classifier}"
+        choosers["oracle"] = "oracle"
+        steer_rows = steering(args.task, specs, choosers, args.trials, args.seed)
+    finally:
+        service.terminate()
+        service.wait(30)
+    monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
+                                                               args.bundle, specs, args.threshold)
+    meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,
+            "machine": f"{os.cpu_count()} CPU cores"}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"paper_tables_{args.task}.json").write_text(
+        json.dumps({"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows}, indent=1))
+    md = markdown(args.task, steer_rows, monitor_rows, meta)
+    (RESULTS / f"paper_tables_{args.task}.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
