@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Rebuild the shipped default bundles from nothing, with the project's own commands and fixed seeds:
+# sim dataset -> world model (small preset) -> verifier -> narrator + bundle -> evaluation tables.
+# On the 2-core CPU this takes about an hour per task; pass TASKS="cup" to build one.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+TASKS=${TASKS:-"cup fork"}
+SEED=${SEED:-0}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+fw() { .venv/bin/forewarn "$@"; }
+# the classifier baseline learns the training description's labels only
+training_spec() { case "$1" in cup) echo cup_serve ;; fork) echo fork_sanitation ;; esac; }
+
+# the verifier is task-agnostic: one adapter, trained on the procedural corpus, serves every bundle
+[ -f runs/verifier/verifier_adapter/forewarn_verifier.json ] ||
+  fw train-verifier --out runs/verifier --minutes 18 --threads 1 --seed "$SEED"
+
+for task in $TASKS; do
+  [ -f "data/$task.hdf5" ] || fw sim generate --task "$task" --episodes 350 --seed "$SEED" --out "data/$task.hdf5"
+  steps=700; [ "$task" = fork ] && steps=500
+  [ -f "runs/$task/world_model/world_model.safetensors" ] ||
+    fw train-world-model --data "data/$task.hdf5" --preset small --steps "$steps" --threads 1 --seed "$SEED" \
+      --out "runs/$task/world_model"
+  fw train-narrator --data "data/$task.hdf5" --world-model "runs/$task/world_model" --seed "$SEED" \
+    --verifier runs/verifier/verifier_adapter --minutes 15 --threads 1 --val-every 12 --out "bundles/$task"
+  fw sim train-classifier --data "data/$task.hdf5" --world-model "runs/$task/world_model" \
+    --spec "$(training_spec "$task")" --out "runs/$task/classifier" --epochs 40
+  .venv/bin/python bench/paper_tables.py --task "$task" --bundle "bundles/$task" \
+    --classifier "runs/$task/classifier" --trials 20 --seed "$SEED"
+done
