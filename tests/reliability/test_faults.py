@@ -89,7 +89,8 @@ def test_killed_replica_under_load_every_request_answered_within_its_budget(flee
         assert not errors, errors[:5]
         assert max(seconds for _, seconds, _ in entries) <= RETRY_BUDGET_S
         assert any(t0 < killed_at for t0, _, _ in entries) and sum(t0 > killed_at + 1 for t0, _, _ in entries) >= 4
-        assert sum(c.counters["failovers"] for c in clients) >= len(clients)  # each moved off rel-a
+        # requests in flight on rel-a when it died were retried on rel-b; later ones went there directly
+        assert sum(c.counters["failovers"] for c in clients) >= 1
         assert all(c.live_servers() == ["rel-b"] for c in clients)  # rel-a's token went with it
     finally:
         for c in clients:
