@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import re
 import threading
 import time
 import uuid
@@ -46,7 +47,7 @@ log = logging.getLogger("forewarn.http")
 STATIC = Path(__file__).parent / "static"
 ENDPOINTS = {"/steer", "/narrate", "/verify", "/info", "/healthz", "/readyz", "/metrics", "/stats", "/dashboard",
              "/openapi.json", "/docs"}
-_RID = __import__("re").compile(REQUEST_ID_PATTERN)
+_RID = re.compile(REQUEST_ID_PATTERN)
 OFFLOAD_BYTES = 256 * 1024  # decode bodies larger than this off the event loop
 
 

@@ -102,10 +102,6 @@ class _Request(_Strict):
                                    description="echoed back (over HTTP the X-Request-Id header wins)")
 
 
-def _task_field():
-    return Field(min_length=1, description="the task description the plan must fulfil")
-
-
 def _utf8(v: str) -> str:
     """JSON may carry lone surrogates ("\\ud800"), which no tokenizer or UTF-8 encoder takes."""
     try:
@@ -116,7 +112,7 @@ def _utf8(v: str) -> str:
 
 
 class _Task(_Request):
-    task: StrictStr = _task_field()
+    task: StrictStr = Field(min_length=1, description="the task description the plan must fulfil")
 
     @field_validator("task")
     @classmethod
