@@ -55,9 +55,9 @@ def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
 
 
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
-          minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 4e-4, projector_lr: float = 1e-3,
+          minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
-          choice_method: str = "judge") -> dict:
+          choice_method: str = "judge", val_every: int | None = None) -> dict:
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -83,22 +83,36 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     steps_per_epoch = (len(train_set) + batch - 1) // batch
     deadline = t0 + minutes * 60
     history = []
-    best = {"val_loss": validation_loss(lm, val_set, batch), "epoch": 0}
+    best = {"val_loss": validation_loss(lm, val_set, batch), "epoch": 0, "steps": 0}
     best_state = _trainable_state(lm)
     print(f"{len(train_set)} train / {len(val_set)} val / {len(sets['test'])} test windows; "
           f"initial val loss {best['val_loss']:.3f}", flush=True)
     gen = torch.Generator().manual_seed(seed)
-    step, stopped = 0, "epochs"
+    step, stopped, losses = 0, "epochs", []
+    val_every = val_every or steps_per_epoch
+
+    def validate(epoch: int) -> None:
+        nonlocal best, best_state
+        val = validation_loss(lm, val_set, batch)
+        history.append({"epoch": epoch, "steps": step, "train_loss": sum(losses) / max(len(losses), 1),
+                        "val_loss": val, "seconds": round(time.time() - t0, 1)})
+        losses.clear()
+        marker = ""
+        if val < best["val_loss"]:
+            best, best_state, marker = {"val_loss": val, "epoch": epoch, "steps": step}, _trainable_state(lm), " (best)"
+        tqdm.write(f"epoch {epoch} step {step}: train loss {history[-1]['train_loss']:.3f}, "
+                   f"val loss {val:.3f}{marker}")
+
     lm.train()
     try:
         for epoch in range(1, epochs + 1):
             order = torch.randperm(len(train_set), generator=gen).tolist()
             bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch}/{epochs}", unit="step", dynamic_ncols=True)
-            losses = []
             for i in bar:
-                frac = step / (epochs * steps_per_epoch)
+                # warm-up over 10 steps, then linear decay to 10% by the last epoch or the time budget
+                frac = max(step / (epochs * steps_per_epoch), (time.time() - t0) / (minutes * 60))
                 for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
-                    g["lr"] = base * min(1.0, (step + 1) / 10) * (1 - 0.9 * frac)
+                    g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
                 idx = order[i:i + batch]
                 loss = lm.narration_loss(train_set.latents[idx], [train_set.narrations[j] for j in idx])
                 optimizer.zero_grad(set_to_none=True)
@@ -108,19 +122,16 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                 step += 1
                 losses.append(loss.item())
                 bar.set_postfix(loss=f"{loss.item():.3f}")
+                if step % val_every == 0:
+                    validate(epoch)
                 if time.time() > deadline:
                     stopped = "time budget"
                     break
             bar.close()
-            val = validation_loss(lm, val_set, batch)
-            history.append({"epoch": epoch, "steps": step, "train_loss": sum(losses) / len(losses), "val_loss": val,
-                            "seconds": round(time.time() - t0, 1)})
-            marker = ""
-            if val < best["val_loss"]:
-                best, best_state, marker = {"val_loss": val, "epoch": epoch}, _trainable_state(lm), " (best)"
-            print(f"epoch {epoch}: train loss {history[-1]['train_loss']:.3f}, val loss {val:.3f}{marker}", flush=True)
             if stopped != "epochs":
                 break
+        if losses:  # steps since the last validation
+            validate(epoch)
     except KeyboardInterrupt:
         stopped = "interrupted"
         print("interrupted: writing the bundle with the best checkpoint so far", file=sys.stderr)
@@ -135,7 +146,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         verifier_spec = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
                          "position_prior": meta["position_prior"]}
     info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
-            "seed": seed, "epochs_run": len(history), "steps": step, "stopped": stopped, "batch": batch, "lr": lr,
+            "seed": seed, "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
+            "batch": batch, "lr": lr,
             "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
     Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
@@ -152,7 +164,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--minutes", type=float, default=15.0, help="time budget; stops after the running epoch")
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--lr", type=float, default=4e-4, help="LoRA learning rate")
+    p.add_argument("--lr", type=float, default=1e-3, help="LoRA learning rate")
+    p.add_argument("--val-every", type=int, help="validate every N steps (default: once per epoch)")
     p.add_argument("--projector-lr", type=float, default=1e-3)
     p.add_argument("--choice-method", choices=["judge", "mcq"], default="judge",
                    help="how the bundle's trained verifier chooses: per-candidate judgement or multiple choice")
@@ -169,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
                      args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
-                     args.choice_method)
+                     args.choice_method, args.val_every)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

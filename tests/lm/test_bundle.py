@@ -76,3 +76,14 @@ def test_a_bad_manifest_is_refused(bundle_copy):
 def test_an_unknown_backbone_reference_is_refused_naming_it(tmp_path):
     with pytest.raises(BackboneError, match="no-such-model"):
         resolve_backbone("no-such-model", tmp_path)
+
+
+def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
+    torch.manual_seed(4)
+    latents = torch.randn(3, 16, 40) * 3
+    plain = Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "narrator"})
+    merged = Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "narrator"}, merge=True)
+    assert not hasattr(merged.lm.model, "peft_config")  # the LoRA layers are gone, folded into the weights
+    assert merged.lm.narrate(latents, max_new_tokens=8) == plain.lm.narrate(latents, max_new_tokens=8)
+    with pytest.raises(ValueError, match="cannot merge"):
+        Bundle.load(tiny_bundle, device="cpu", merge=True)  # its verifier adapter needs the unmerged backbone
