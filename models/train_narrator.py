@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn as nn
 from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, load_backbone, sha256_file
@@ -42,6 +43,38 @@ def validation_loss(lm: LatentLM, vqa: VQASet, batch: int) -> float:
         n += len(text)
     lm.train()
     return total / max(n, 1)
+
+
+class StandardizedProjector(nn.Module):
+    """The projector during training: the linear layer sees latents standardised per dimension with
+    training-set statistics (deter and stoch differ in scale by orders of magnitude, and a few large
+    dimensions would otherwise dominate the first steps). folded() turns it back into the plain
+    nn.Linear(latent_dim -> hidden) that the bundle stores and serving applies to raw latents."""
+
+    def __init__(self, linear: nn.Linear, latents: torch.Tensor):
+        super().__init__()
+        self.linear = linear
+        flat = latents.reshape(-1, latents.shape[-1]).float()
+        self.register_buffer("mean", flat.mean(0).to(linear.weight))
+        self.register_buffer("std", (flat.std(0) + 1e-3).to(linear.weight))
+
+    @property
+    def weight(self) -> torch.Tensor:
+        return self.linear.weight
+
+    @property
+    def bias(self) -> torch.Tensor:
+        return self.linear.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linear((x - self.mean) / self.std)
+
+    @torch.no_grad()
+    def folded(self) -> nn.Linear:
+        out = nn.Linear(self.linear.in_features, self.linear.out_features).to(self.linear.weight)
+        out.weight.copy_(self.linear.weight / self.std)
+        out.bias.copy_(self.linear.bias - out.weight @ self.mean)
+        return out
 
 
 def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
@@ -75,6 +108,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         prompts = meta["prompts"]  # the verifier only answers well with the prompts it was trained on
     model, tokenizer = load_backbone(backbone, device)
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
+    lm.projector = StandardizedProjector(lm.projector, train_set.latents)
     _match_embedding_scale(lm, train_set.latents)
     lora_params = [p for n, p in lm.model.named_parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW([{"params": lora_params, "lr": lr},
@@ -139,6 +173,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         params = dict(lm.named_parameters())
         for k, v in best_state.items():
             params[k].copy_(v)
+    lm.projector = lm.projector.folded()
     lm.eval()
     verifier_spec = {"kind": "base", "choice_method": "mcq", "calibration": "cyclic"}  # zero-shot: no judge skill
     if verifier is not None:

@@ -147,3 +147,12 @@ def test_category_matcher_agrees_with_every_sim_narration_template():
                 for part in ("handle", "rim") if "{part}" in template else ("handle",):
                     text = template.format(**{**values, "part": part})
                     assert narration_category(task, phase, text) == category, text
+
+
+def test_the_standardised_training_projector_folds_into_the_same_plain_linear():
+    torch.manual_seed(5)
+    latents = torch.randn(20, 16, 12) * torch.logspace(-2, 2, 12) + torch.linspace(-5, 5, 12)
+    proj = train_narrator.StandardizedProjector(torch.nn.Linear(12, 7), latents)
+    folded = proj.folded()
+    assert type(folded) is torch.nn.Linear
+    torch.testing.assert_close(folded(latents), proj(latents), rtol=1e-4, atol=1e-4)
