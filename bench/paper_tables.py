@@ -49,15 +49,18 @@ def start_service(bundle: Path, port: int) -> subprocess.Popen:
     raise RuntimeError("forewarn serve did not become ready in 300 s")
 
 
-def steering(task: str, specs, choosers: dict[str, str], trials: int, seed: int) -> list[dict]:
-    from sim.closed_loop import evaluate, make_chooser
+def steering(task: str, specs, choosers: dict[str, str], trials: int, service_trials: int, seed: int,
+             deadline_ms: float) -> list[dict]:
+    from sim.closed_loop import ServiceChooser, evaluate, make_chooser
 
     rows = []
     for spec in specs:
         for label, steer in choosers.items():
-            chooser = make_chooser(steer)
+            is_service = steer.startswith("http")
+            chooser = (ServiceChooser(steer, deadline_ms=deadline_ms, timeout_s=deadline_ms / 1000 + 10) if is_service
+                       else make_chooser(steer))
             try:
-                r = evaluate(task, spec, chooser, trials=trials, seed=seed)
+                r = evaluate(task, spec, chooser, trials=service_trials if is_service else trials, seed=seed)
             finally:
                 chooser.close()
             rows.append({"spec": spec.name, "split": spec.split, "method": label, "trials": r["trials"],
@@ -107,7 +110,7 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
     methods = list(dict.fromkeys(r["method"] for r in steer_rows))
     specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
     header = " | ".join(f"{s} ({sp})" for s, sp in specs)
-    out = [f"# {task}: steering success ({meta['trials']} trials per cell, seed {meta['seed']}, "
+    out = [f"# {task}: steering success (trials per cell as given, seed {meta['seed']}, "
            f"N={meta['samples']} plans -> K=6)", "", f"| method | {header} |", "|---" * (len(specs) + 1) + "|"]
     for m in methods:
         cells = []
@@ -132,9 +135,12 @@ def main() -> int:
     p.add_argument("--data", type=Path, help="dataset for the failure monitor (default data/<task>.hdf5)")
     p.add_argument("--classifier", type=Path, help="Classifier-Dyn-Latent directory (sim train-classifier)")
     p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--service-trials", type=int, help="trials for FOREWARN, whose steps are slow on a CPU "
+                   "(default: --trials)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threshold", type=float, default=0.5, help="judge p_success >= this is 'acceptable'")
     p.add_argument("--skip-monitor", action="store_true")
+    p.add_argument("--deadline-ms", type=float, default=60_000, help="per steer request (60 s at most)")
     args = p.parse_args()
 
     from sim.spec import shipped_specs
@@ -147,10 +153,14 @@ def main() -> int:
         if args.classifier:
             choosers["Classifier-Dyn-Latent"] = f"classifier:{args.classifier}"
         choosers["oracle"] = "oracle"
-        steer_rows = steering(args.task, specs, choosers, args.trials, args.seed)
+        steer_rows = steering(args.task, specs, choosers, args.trials, args.service_trials or args.trials, args.seed,
+                              args.deadline_ms)
     finally:
         service.terminate()
-        service.wait(30)
+        try:
+            service.wait(30)
+        except subprocess.TimeoutExpired:
+            service.kill()
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
     meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,

@@ -72,7 +72,7 @@ class ServiceChooser(Chooser):
     """Asks a running steering service (DESIGN §4 steer). `target` is an http(s) URL, or
     zenoh[:ENDPOINT] for the zenoh frontend. The client is imported only when used."""
 
-    def __init__(self, target: str, k: int = 6, deadline_ms: float | None = None):
+    def __init__(self, target: str, k: int = 6, deadline_ms: float | None = None, timeout_s: float | None = None):
         is_http = target.startswith(("http://", "https://"))
         if not is_http and not (target == "zenoh" or target.startswith("zenoh:")):
             raise ValueError(f"steer: expected base, oracle, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
@@ -81,11 +81,12 @@ class ServiceChooser(Chooser):
         except ImportError:
             raise ValueError("steer: a service needs forewarn_client (pip install -e clients/python)") from None
         self.name = target
+        opts = {"timeout_s": timeout_s} if timeout_s else {}
         if is_http:
-            self.client = Client(target)
+            self.client = Client(target, **opts)
         else:
             endpoint = target.partition(":")[2]
-            self.client = Client.zenoh(connect=[endpoint]) if endpoint else Client.zenoh()
+            self.client = Client.zenoh(connect=[endpoint], **opts) if endpoint else Client.zenoh(**opts)
         self.k, self.deadline_ms = k, deadline_ms
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:
