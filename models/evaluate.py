@@ -133,14 +133,18 @@ def run_choice(args) -> dict:
 # ---------------------------------------------------------------------------------------- latency
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def _median_times(fns: dict, repeats: int) -> dict[str, float]:
+    """Median seconds per function; the functions take turns in every round, so a change in machine
+    load during the measurement hits them all alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def run_latency(args) -> dict:
@@ -166,20 +170,28 @@ def run_latency(args) -> dict:
         with lm._inference("narrator"):
             lm._greedy([ids] * args.k, latents, [start] * args.k, args.tokens)
 
-    def unshared():
-        lm.share_prefix = False
-        try:
-            ours()
-        finally:
-            lm.share_prefix = True
+    def unshared(fn):
+        def run():
+            lm.share_prefix = False
+            try:
+                fn()
+            finally:
+                lm.share_prefix = True
+        return run
 
-    out = {"device": str(lm.device), "threads": torch.get_num_threads(), "k": args.k, "new_tokens": args.tokens,
-           "narrate_s": _median_time(ours, args.repeats),
-           "narrate_without_shared_prefix_s": _median_time(unshared, args.repeats),
-           "narrate_generate_baseline_s": _median_time(baseline, args.repeats),
-           "choose_cyclic_s": _median_time(lambda: lm.choose(task, narrations, "cyclic"), args.repeats),
-           "choose_one_pass_s": _median_time(lambda: lm.choose(task, narrations, "none"), args.repeats),
-           "judge_s": _median_time(lambda: lm.judge(task, narrations), args.repeats)}
+    def judge():
+        lm.judge(task, narrations)
+
+    out = {"device": str(lm.device), "threads": torch.get_num_threads(), "k": args.k, "new_tokens": args.tokens}
+    out |= _median_times({
+        "narrate_s": ours,
+        "narrate_without_shared_prefix_s": unshared(ours),
+        "narrate_generate_baseline_s": baseline,
+        "choose_mcq_cyclic_s": lambda: lm.choose(task, narrations, "cyclic", "mcq"),
+        "choose_mcq_one_pass_s": lambda: lm.choose(task, narrations, "none", "mcq"),
+        "choose_judge_s": lambda: lm.choose(task, narrations, method="judge"),
+        "judge_s": judge,
+        "judge_without_shared_prefix_s": unshared(judge)}, args.repeats)
     for k, v in out.items():
         print(f"{k:32s} {v:.3f}" if isinstance(v, float) else f"{k:32s} {v}")
     return out

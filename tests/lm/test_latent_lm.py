@@ -146,8 +146,8 @@ def test_eval_latency_times_every_lm_stage_and_the_generate_baseline(tiny_bundle
                               "--device", "cpu", "--json", str(out)])
     assert evaluate.run(args) == 0
     result = json.loads(out.read_text())
-    for key in ("narrate_s", "narrate_without_shared_prefix_s", "narrate_generate_baseline_s", "choose_cyclic_s",
-                "choose_one_pass_s", "judge_s"):
+    for key in ("narrate_s", "narrate_without_shared_prefix_s", "narrate_generate_baseline_s", "choose_mcq_cyclic_s",
+                "choose_mcq_one_pass_s", "choose_judge_s", "judge_s"):
         assert result[key] > 0, key
 
 
