@@ -115,7 +115,6 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                                    {"params": lm.projector.parameters(), "lr": projector_lr}], weight_decay=0.0)
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     steps_per_epoch = (len(train_set) + batch - 1) // batch
-    deadline = t0 + minutes * 60
     history = []
     best = {"val_loss": validation_loss(lm, val_set, batch), "epoch": 0, "steps": 0}
     best_state = _trainable_state(lm)
@@ -123,6 +122,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
           f"initial val loss {best['val_loss']:.3f}", flush=True)
     gen = torch.Generator().manual_seed(seed)
     step, stopped, losses = 0, "epochs", []
+    t_train = time.time()  # the budget counts training only, not building the VQA set
+    deadline = t_train + minutes * 60
     val_every = val_every or steps_per_epoch
 
     def validate(epoch: int) -> None:
@@ -144,7 +145,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
             bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch}/{epochs}", unit="step", dynamic_ncols=True)
             for i in bar:
                 # warm-up over 10 steps, then linear decay to 10% by the last epoch or the time budget
-                frac = max(step / (epochs * steps_per_epoch), (time.time() - t0) / (minutes * 60))
+                frac = max(step / (epochs * steps_per_epoch), (time.time() - t_train) / (minutes * 60))
                 for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
                     g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
                 idx = order[i:i + batch]
@@ -197,7 +198,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verifier", type=Path, help="verifier adapter directory (python -m models.train_verifier)")
     p.add_argument("--backbone", default=DEFAULT_BACKBONE, help="built-in name or a local HF causal-LM directory")
     p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--minutes", type=float, default=15.0, help="time budget; stops after the running epoch")
+    p.add_argument("--minutes", type=float, default=15.0,
+                   help="training time budget (after building the VQA set); the LR decays over it")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-3, help="LoRA learning rate")
     p.add_argument("--val-every", type=int, help="validate every N steps (default: once per epoch)")
