@@ -185,7 +185,10 @@ class Bundle:
             raise BundleError(f"{path}: the projector writes {out_dim}-dim embeddings but the backbone "
                               f"{lm_spec['backbone']!r} has hidden size {hidden}")
         prompts = lm_spec.get("prompts") or {}
-        verifier_spec = verifier or manifest["verifier"]
+        verifier_spec = manifest["verifier"]
+        if verifier:  # an override of the same kind keeps the bundle's measured settings it does not name
+            verifier_spec = {**verifier_spec, **verifier} if verifier.get("kind") == verifier_spec.get("kind") \
+                else verifier
         chosen = _verifier_from_spec(verifier_spec, prompts)
         prior = verifier_spec.get("position_prior")  # measured for that verifier; an override brings its own
         verifier_dir = path / lm_spec["verifier_adapter"] if lm_spec.get("verifier_adapter") else None
