@@ -34,7 +34,8 @@ def free_port() -> int:
 def start_service(bundle: Path, port: int) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host",
                              "127.0.0.1", "--port", str(port), "--no-zenoh", "--log-format", "text",
-                             "--log-level", "WARNING", "--torch-threads", "1"], env={**os.environ, "FOREWARN_MAX_PLANS": "256"})
+                             "--log-level", "WARNING", "--torch-threads", "1"],
+                            env={**os.environ, "FOREWARN_MAX_PLANS": "256"})
     deadline = time.time() + 300
     while time.time() < deadline:
         if proc.poll() is not None:
