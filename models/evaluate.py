@@ -123,10 +123,10 @@ def run_choice(args) -> dict:
         out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate or None, method)
         print(f"{key:11s} seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
               + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
-    out["judge"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
+    out["judge_accuracy"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
                     for split in ("seen", "unseen")}
     print("judge: " + "  ".join(f"{s} acc {r['accuracy']:.3f} (tpr {r['tpr']:.2f}, tnr {r['tnr']:.2f})"
-                                for s, r in out["judge"].items()))
+                                for s, r in out["judge_accuracy"].items()))
     return out
 
 
