@@ -128,10 +128,10 @@ def place_outcomes(thing: Thing) -> list[Outcome]:
 # narration templates per outcome kind; {o} object, {p} part, {pc} part with an optional cue, {t} target
 NARRATIONS: dict[str, list[str]] = {
     "lift": [
-        "The robot grasps the {o} by the {pc}{inside} and lifts it about {h} cm{upright}.",
-        "The gripper pinches the {os} {pc}{inside} and raises the {o} {h} cm off the table{upright}.",
-        "Holding the {o} by its {pc}{inside}, the robot picks it up about {h} cm{upright}.",
-        "The robot closes its fingers on the {pc} of the {o}{inside} and lifts it {h} cm{upright}.",
+        "The robot grasps the {o} by the {pc} and lifts it about {h} cm{upright}.",
+        "The gripper pinches the {os} {pc} from above and raises the {o} {h} cm off the table{upright}.",
+        "Holding the {o} by its {pc}, the robot picks it up about {h} cm{upright}.",
+        "The robot closes its fingers on the {pc} of the {o} and lifts it {h} cm{upright}.",
     ],
     "dropped": [
         "The robot lifts the {o} by the {p} but it slips out of the fingers and falls back down.",
@@ -188,19 +188,49 @@ def possessive(noun: str) -> str:
     return noun + ("'" if noun.endswith("s") else "'s")
 
 
+# extra lift phrasings that depend on the grasped part, in the simulator's words: a finger inside, the
+# fingers outside, the other part left untouched; {a} is the part or a synonym ("lip" for a rim)
+LIFT_INSIDE = [
+    "One finger goes inside the {o} and the other outside; the robot pinches the {a} and raises the {o} {h} cm"
+    "{upright}.",
+    "The gripper grips the {a} of the {o}, touching its inner surface, and lifts it about {h} cm{upright}.",
+    "The robot grasps the {o} by the {a} with one finger inside the {o} and lifts it about {h} cm{upright}.",
+]
+LIFT_OUTSIDE = [
+    "Holding the {o} by its {pc}, the robot picks it up about {h} cm, fingers outside the {o}{upright}.",
+    "The robot closes its fingers around the outside of the {os} {a} and lifts it about {h} cm{upright}.",
+]
+LIFT_AWAY = [
+    "The robot grasps the {o} by its {pc}, away from the {other}, and lifts it about {h} cm{upright}.",
+    "The gripper pinches the {os} {a} and raises the {o} {h} cm; the {other} is not touched{upright}.",
+]
+SYNONYMS = {"rim": ("rim", "lip"), "body": ("body", "wall"), "side": ("side", "wall"), "tines": ("tines", "prongs")}
+
+
 def narrate(o: Outcome, thing: Thing, obj: str, target: str, rng: random.Random) -> str:
     part = thing.part(o.part) if o.part else None
     pc = o.part or ""
     if part and part.cue and rng.random() < 0.5:
         pc = f"{part.cue} {part.name}"
-    inside = f" with one finger inside the {obj}" if part and part.inside else ""
+    templates = NARRATIONS[o.kind]
+    inside = ""
+    if part and o.kind == "lift":
+        if part.inside:
+            templates = LIFT_INSIDE
+        else:
+            templates = templates + (LIFT_OUTSIDE if any(p.inside for p in thing.parts) else [])
+            templates = templates + (LIFT_AWAY if len(thing.parts) > 1 else [])
+    elif part and part.inside:
+        inside = f" with one finger inside the {obj}"
     upright = ""
     if thing.liquid and o.kind == "lift":
-        upright = rng.choice([f"; the {obj} stays upright", f"; the {obj} stays upright", ""])
-    text = rng.choice(NARRATIONS[o.kind]).format(
+        upright = rng.choice([f"; the {obj} stays upright", "; it stays upright", ""])
+    others = [p.name for p in thing.parts if p.name != o.part]
+    text = rng.choice(templates).format(
         o=obj, os=possessive(obj), p=o.part or "", pc=pc, t=target, inside=inside,
+        a=rng.choice(SYNONYMS.get(o.part or "", (o.part or "",))), other=rng.choice(others) if others else "",
         h=rng.randint(3, 15), r=rng.randint(2, 6), R=rng.randint(12, 30), upright=upright, l=thing.liquid or "contents")
-    return text
+    return text.replace("the tines is", "the tines are").replace("the bristles is", "the bristles are")
 
 
 # ------------------------------------------------------------------------------------------ constraints
@@ -449,6 +479,12 @@ class JudgeItem:
     source: str
 
 
+def _narrated_name(task: Task, rng: random.Random) -> str:
+    """Narrations need not use the task's word for the object ("a cup" in the task, "the mug" in the
+    narration), as the simulator's narrations do not."""
+    return task.obj if rng.random() < 0.6 else rng.choice(task.thing.names)
+
+
 def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceItem | None:
     outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
     good = [o for o in outcomes if task.success(o)]
@@ -466,7 +502,7 @@ def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceIte
             hard.append(o)
     picked = rng.sample(good, n_good) + hard
     rng.shuffle(picked)
-    narrations = [narrate(o, task.thing, task.obj, task.target, rng) for o in picked]
+    narrations = [narrate(o, task.thing, _narrated_name(task, rng), task.target, rng) for o in picked]
     return ChoiceItem(task.description, narrations, [i for i, o in enumerate(picked) if task.success(o)],
                       task.split, task.source)
 
@@ -499,7 +535,7 @@ def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
         if pool:
             o = rng.choice(pool)
             made += 1
-            yield JudgeItem(task.description, narrate(o, task.thing, task.obj, task.target, rng), want,
+            yield JudgeItem(task.description, narrate(o, task.thing, _narrated_name(task, rng), task.target, rng), want,
                             task.split, task.source)
 
 
