@@ -99,6 +99,43 @@ def paper_reports(lm: LatentLM, n: int, seed: int, calibrate: str = "cyclic", me
             for name in PAPER_TASKS}
 
 
+def sim_choice_items(data: Path, n: int, seed: int, k_range: tuple[int, int] = (2, 6)) -> dict[str, list]:
+    """Per shipped sim spec of the dataset's task: choice items whose candidates are real ground-truth
+    narrations of the dataset's segments, labelled by the spec's success rule. A candidate is
+    acceptable when the rule is not already false on the fields known after its phase (a good pick
+    still needs a good place); place-phase candidates come from episodes whose pick was acceptable,
+    as at the second steering point of an episode."""
+    import random
+
+    from models.data import dataset_info, load_episodes
+    from models.verifier_corpus import ChoiceItem
+    from sim.spec import shipped_specs
+
+    task = (dataset_info(data).get("env_args") or {}).get("task", "")
+    segments = [(ep.name, seg) for ep in load_episodes(data) for seg in ep.segments]
+    out = {}
+    for spec in shipped_specs(task):
+        rng = random.Random(f"sim-{spec.name}-{seed}")
+        ok = {(name, seg["start"]): spec.evaluate(seg["outcome"]) is not False for name, seg in segments}
+        first_ok = {name for name, seg in segments if seg["start"] == 0 and ok[(name, 0)]}
+        by_phase: dict[str, list] = {}
+        for name, seg in segments:
+            if seg["start"] == 0 or name in first_ok:
+                by_phase.setdefault(seg["phase"], []).append((seg, ok[(name, seg["start"])]))
+        items = []
+        for _ in range(100 * n):
+            if len(items) == n:
+                break
+            pool = by_phase[rng.choice(sorted(by_phase))]
+            cands = rng.sample(pool, min(rng.randint(*k_range), len(pool)))
+            good = [i for i, (_, accepted) in enumerate(cands) if accepted]
+            if good and len(good) < len(cands) and len({c["narration"] for c, _ in cands}) == len(cands):
+                items.append(ChoiceItem(spec.description, [c["narration"] for c, _ in cands], good, spec.split,
+                                        spec.name))
+        out[spec.name] = items
+    return out
+
+
 def _load_verifier(args) -> LatentLM:
     from models.backbone import load_backbone
     from models.bundle import Bundle
@@ -123,6 +160,14 @@ def run_choice(args) -> dict:
         out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate or None, method)
         print(f"{key:11s} seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
               + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
+    if args.data:  # real ground-truth narrations of a sim dataset, labelled by the shipped task specs
+        sim_items = sim_choice_items(args.data, max(10, args.n // 2), args.seed)
+        for key in args.variants:
+            method, _, calibrate = key.partition(":")
+            out[key]["sim"] = {name: choice_report(lm, items, calibrate or None, method=method)
+                               for name, items in sim_items.items()}
+            print(f"{key:11s} sim narrations: " + "  ".join(f"{k} {v['accuracy']:.2f} (n={v['n']})"
+                                                           for k, v in out[key]["sim"].items()), flush=True)
     out["judge_accuracy"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
                     for split in ("seen", "unseen")}
     print("judge: " + "  ".join(f"{s} acc {r['accuracy']:.3f} (tpr {r['tpr']:.2f}, tnr {r['tnr']:.2f})"
@@ -209,6 +254,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ch.add_argument("--backbone", default="smollm2-135m-instruct",
                     help="with --verifier-adapter, or alone for the zero-shot backbone")
     ch.add_argument("--n", type=int, default=100, help="items per split")
+    ch.add_argument("--data", type=Path, help="also score candidate sets of real narrations from this sim dataset")
     ch.add_argument("--variants", nargs="+", default=["mcq:cyclic", "judge"],
                     choices=["mcq:cyclic", "mcq:prior", "mcq:none", "judge"],
                     help="choose() methods to report: multiple choice with a position-bias calibration "

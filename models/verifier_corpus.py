@@ -198,6 +198,7 @@ LIFT_INSIDE = [
 ]
 LIFT_OUTSIDE = [
     "Holding the {o} by its {pc}, the robot picks it up about {h} cm, fingers outside the {o}{upright}.",
+    "Holding the {o} by its {pc}, fingers outside the {o}, the robot picks it up about {h} cm{upright}.",
     "The robot closes its fingers around the outside of the {os} {a} and lifts it about {h} cm{upright}.",
 ]
 LIFT_AWAY = [
