@@ -22,6 +22,11 @@ NARR = {"handle_lift": "The robot grasps the cup by the handle and lifts it abou
         "knocked_over": "The gripper pushes against the cup and knocks it over onto its side."}
 
 
+OUTCOME = {c: {"grasped_part": part, "lifted": part != "none", "tipped": part == "none", "finger_inside": part == "rim",
+               "dropped": False, "lifted_height": 0.07, "tilt_deg": 0.0, "displacement": 0.0}
+           for c, part in (("handle_lift", "handle"), ("rim_lift", "rim"), ("knocked_over", "none"))}
+
+
 def write_dataset(path, episodes=10, T=64, seed=0):
     rng = np.random.default_rng(seed)
     with h5py.File(path, "w") as f:
@@ -38,8 +43,8 @@ def write_dataset(path, episodes=10, T=64, seed=0):
             g.attrs["num_samples"] = T
             g.attrs["behavior"] = cat
             g.attrs["source"] = "rollout"
-            g.attrs["segments"] = json.dumps([{"start": 0, "end": T, "phase": "grasp", "mode": cat, "outcome": {},
-                                               "narration": NARR[cat], "category": cat}])
+            g.attrs["segments"] = json.dumps([{"start": 0, "end": T, "phase": "grasp", "mode": cat,
+                                               "outcome": OUTCOME[cat], "narration": NARR[cat], "category": cat}])
     return path
 
 
@@ -156,3 +161,16 @@ def test_the_standardised_training_projector_folds_into_the_same_plain_linear():
     folded = proj.folded()
     assert type(folded) is torch.nn.Linear
     torch.testing.assert_close(folded(latents), proj(latents), rtol=1e-4, atol=1e-4)
+
+
+def test_sim_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
+    from models.evaluate import sim_choice_items
+
+    items = sim_choice_items(dataset, n=6, seed=0)
+    assert set(items) == {"cup_serve", "cup_oily_handle"}
+    accepted = {"cup_serve": {NARR["handle_lift"]}, "cup_oily_handle": {NARR["rim_lift"]}}
+    for name, its in items.items():
+        assert len(its) == 6
+        for it in its:
+            assert {it.narrations[i] for i in it.good} == accepted[name] & set(it.narrations)
+            assert 0 < len(it.good) < len(it.narrations)
