@@ -360,11 +360,12 @@ class Task:
     split: str = T
     source: str = "corpus"
 
+    def goal_reached(self, o: Outcome) -> bool:
+        """The goal alone (picked up / placed), whatever the constraints say."""
+        return _picked(o, self.thing) if o.phase == "pick" else _placed(o, self.thing)
+
     def success(self, o: Outcome) -> bool:
-        if o.phase == "pick":
-            ok = _picked(o, self.thing)
-        else:
-            ok = _placed(o, self.thing)
+        ok = self.goal_reached(o)
         for kind, part in self.constraints:
             pick_rule, place_rule = constraint_rule(kind, part)
             ok = ok and (pick_rule if o.phase == "pick" else place_rule)(o, self.thing)
@@ -494,14 +495,12 @@ def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceIte
         return None
     n_good = rng.randint(1, max(1, min(len(good), k - 1, 2 if rng.random() < 0.8 else 3)))
     n_bad = min(k - n_good, len(bad))
-    # failures that grasp some part are the hard ones (they differ from a success in one detail)
-    weights = [3.0 if o.part else 1.0 for o in bad]
-    hard = []
-    while len(hard) < n_bad:
-        o = rng.choices(bad, weights)[0]
-        if o not in hard:
-            hard.append(o)
-    picked = rng.sample(good, n_good) + hard
+    # the constraint violations go in first: a clumsy failure (a drop, a miss) is easy to reject
+    # without reading the task, and a verifier trained on those alone ignores the constraints
+    hard = [o for o in bad if task.goal_reached(o)]
+    rng.shuffle(hard)
+    easy = [o for o in bad if o not in hard]
+    picked = rng.sample(good, n_good) + hard[:n_bad] + rng.sample(easy, max(0, n_bad - len(hard)))
     rng.shuffle(picked)
     narrations = [narrate(o, task.thing, _narrated_name(task, rng), task.target, rng) for o in picked]
     return ChoiceItem(task.description, narrations, [i for i, o in enumerate(picked) if task.success(o)],
@@ -524,7 +523,7 @@ def choice_items(split: str, n: int, seed: int, k_range: tuple[int, int] = (2, 6
 
 
 def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
-    """Balanced success/failure narrations, one per item."""
+    """Balanced success/failure narrations, one per item; most failures violate a constraint."""
     rng = random.Random(f"judge-{split}-{seed}")
     made = 0
     while made < n:
@@ -533,6 +532,9 @@ def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
         outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
         want = made % 2 == 0
         pool = [o for o in outcomes if task.success(o) == want]
+        hard = [o for o in pool if not want and task.goal_reached(o)]  # constraint violations, see _candidates
+        if hard and rng.random() < 0.75:
+            pool = hard
         if pool:
             o = rng.choice(pool)
             made += 1
