@@ -61,6 +61,17 @@ def _verifier_from_spec(spec: dict, prompts: dict) -> str | ChatVerifier:
     raise BundleError(f"verifier.kind: {kind!r} is not one of {[*VERIFIER_KINDS, 'openai']}")
 
 
+def _seal(tmp: Path, manifest: dict, out_dir: Path) -> Path:
+    """Hash every file into the manifest, write it, and move the finished directory into place."""
+    manifest["files"] = _hash_tree(tmp)
+    manifest["id"] = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()[:12]
+    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    return out_dir
+
+
 @dataclass
 class Bundle:
     path: Path
@@ -116,13 +127,34 @@ class Bundle:
             "verifier": verifier,
             **({"training": extra} if extra else {}),
         }
-        manifest["files"] = _hash_tree(tmp)
-        manifest["id"] = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()[:12]
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-        return out_dir
+        return _seal(tmp, manifest, out_dir)
+
+    @staticmethod
+    def with_verifier(src: Path, verifier_dir: Path, out_dir: Path, choice_method: str = "judge") -> Path:
+        """A copy of bundle `src` whose verifier is the adapter in `verifier_dir` (models.train_verifier
+        output). The verifier is trained once per backbone, independent of the task, so a better one
+        upgrades existing bundles without retraining their narrators. It must have been trained with the
+        bundle's prompts: the narrator shares the system prompt, and the verifier only answers well
+        with the prompts it learnt."""
+        from models.train_verifier import META_FILE
+
+        src, verifier_dir, out_dir = Path(src), Path(verifier_dir), Path(out_dir)
+        manifest = Bundle.read_manifest(src)
+        meta_path = verifier_dir / META_FILE
+        if not meta_path.is_file():
+            raise BundleError(f"{verifier_dir}: {META_FILE} missing (not a models.train_verifier adapter)")
+        meta = json.loads(meta_path.read_text())
+        if meta.get("prompts") != manifest["lm"].get("prompts"):
+            raise BundleError(f"{verifier_dir}: trained with other prompts than the bundle {src}'s")
+        tmp = out_dir.with_name(out_dir.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(VERIFIER_DIR, MANIFEST))
+        shutil.copytree(verifier_dir, tmp / VERIFIER_DIR, ignore=shutil.ignore_patterns(META_FILE))
+        manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
+        manifest["verifier"] = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
+                                "position_prior": meta["position_prior"]}
+        manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+        return _seal(tmp, manifest, out_dir)
 
     # ------------------------------------------------------------------ loading
     @staticmethod

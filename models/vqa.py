@@ -44,7 +44,8 @@ class Window:
 
 
 def windows(episodes: list[Episode]) -> list[Window]:
-    """One window per recorded segment (a plan of T steps) with its ground-truth narration."""
+    """One window per recorded segment (a plan of T steps) with its ground-truth narration: the
+    segment's canonical phrasing where the dataset has one (see sim.outcome.phrase), else its narration."""
     out = []
     for ep in episodes:
         for i, seg in enumerate(ep.segments):
@@ -54,7 +55,8 @@ def windows(episodes: list[Episode]) -> list[Window]:
             if not 0 <= start < end <= len(ep):
                 raise DataFileError(f"{ep.name}: segment {i} spans [{start}, {end}), "
                                     f"outside the episode's {len(ep)} steps")
-            out.append(Window(ep, start, end, seg["narration"], seg.get("category", ""), seg.get("phase", "")))
+            text = seg.get("canonical_narration") or seg["narration"]
+            out.append(Window(ep, start, end, text, seg.get("category", ""), seg.get("phase", "")))
     return out
 
 

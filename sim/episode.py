@@ -30,6 +30,7 @@ class EpisodeRecord:
     modes: list[str]
     segments: list[Segment]
     narrations: list[str]
+    canonical_narrations: list[str]
 
     @property
     def behavior(self) -> str:
@@ -37,10 +38,11 @@ class EpisodeRecord:
 
     def segment_meta(self) -> list[dict]:
         meta, start = [], 0
-        for mode, seg, text in zip(self.modes, self.segments, self.narrations, strict=True):
+        for mode, seg, text, canonical in zip(self.modes, self.segments, self.narrations, self.canonical_narrations,
+                                              strict=True):
             end = start + len(seg.actions)
             meta.append({"start": start, "end": end, "phase": seg.phase, "mode": mode, "outcome": seg.outcome,
-                         "narration": text, "category": seg.category})
+                         "narration": text, "canonical_narration": canonical, "category": seg.category})
             start = end
         return meta
 
@@ -53,14 +55,15 @@ def run_episode(env: TabletopEnv, policy: BasePolicy, base: int, index: int, str
         raise ValueError(f"modes: task {task.name!r} needs one mode per phase {list(task.phases)}, got {modes}")
     scene, rng, words = episode_seeds(base, index, stream, attempt)
     env.reset(scene)
-    chosen, segments, narrations = [], [], []
+    chosen, segments, narrations, canonical = [], [], [], []
     for i, phase in enumerate(task.phases):
         mode = modes[i] if modes else policy.draw_modes(phase, 1, rng)[0]
         seg = env.execute(task.plan(env, phase, mode, rng, policy.noise), phase, record=record)
         chosen.append(mode)
         segments.append(seg)
         narrations.append(task.narrate(phase, seg.outcome, words))
-    return EpisodeRecord(index, "demo" if modes else "rollout", chosen, segments, narrations)
+        canonical.append(task.narrate(phase, seg.outcome, None))
+    return EpisodeRecord(index, "demo" if modes else "rollout", chosen, segments, narrations, canonical)
 
 
 def run_demo(env: TabletopEnv, base: int, index: int, record: bool = True) -> EpisodeRecord:

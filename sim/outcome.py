@@ -23,9 +23,12 @@ class FieldSpec:
         return value in self.choices
 
 
-def phrase(templates: list[str], rng: np.random.Generator, **values) -> str:
-    """One of several equivalent phrasings, so narrations vary in wording but not in meaning."""
-    return templates[int(rng.integers(len(templates)))].format(**values)
+def phrase(templates: list[str], rng: np.random.Generator | None, **values) -> str:
+    """One of several equivalent phrasings, so narrations vary in wording but not in meaning; without an
+    rng the canonical (first) one, which narrators learn: a narrator cannot tell from the latents which
+    wording a random draw picked, so varied targets only teach it the most common opening words."""
+    index = 0 if rng is None else int(rng.integers(len(templates)))
+    return templates[index].format(**values)
 
 
 def cm(metres: float) -> int:

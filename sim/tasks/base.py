@@ -48,5 +48,6 @@ class Task(ABC):
         """The outcome category label of a phase, e.g. "handle_lift"."""
 
     @abstractmethod
-    def narrate(self, phase: str, outcome: dict, rng: np.random.Generator) -> str:
-        """A ground-truth narration in fine-grained words; one of several phrasings."""
+    def narrate(self, phase: str, outcome: dict, rng: np.random.Generator | None) -> str:
+        """A ground-truth narration in fine-grained words; one of several phrasings (the canonical one
+        when rng is None)."""

@@ -87,3 +87,32 @@ def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
     assert merged.lm.narrate(latents, max_new_tokens=8) == plain.lm.narrate(latents, max_new_tokens=8)
     with pytest.raises(ValueError, match="cannot merge"):
         Bundle.load(tiny_bundle, device="cpu", merge=True)  # its verifier adapter needs the unmerged backbone
+
+
+def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from models.train_verifier import META_FILE
+    from service.cli import main as forewarn
+
+    manifest = json.loads((tiny_bundle / MANIFEST).read_text())
+    adapter = tmp_path / "verifier"
+    shutil.copytree(tiny_bundle / "verifier_adapter", adapter)
+    weights = load_file(str(adapter / "adapter_model.safetensors"))
+    save_file({k: v * 3 for k, v in weights.items()}, str(adapter / "adapter_model.safetensors"))
+    (adapter / META_FILE).write_text(json.dumps({"prompts": manifest["lm"]["prompts"],
+                                                 "position_prior": {"2": [0.5, -0.5]}}))
+    out = tmp_path / "swapped"
+    assert forewarn(["set-verifier", "--bundle", str(tiny_bundle), "--verifier", str(adapter),
+                     "--out", str(out)]) == 0
+    old, new = Bundle.load(tiny_bundle, device="cpu"), Bundle.load(out, device="cpu")
+    assert new.manifest["verifier"]["position_prior"] == {"2": [0.5, -0.5]}
+    task, narrations = "pick up the cup", ["it lifts the cup", "it drops the cup"]
+    assert not torch.allclose(new.lm.judge(task, narrations), old.lm.judge(task, narrations))
+    latents = torch.randn(2, 16, old.world_model.latent_dim)
+    assert new.lm.narrate(latents, max_new_tokens=6) == old.lm.narrate(latents, max_new_tokens=6)
+
+    (adapter / META_FILE).write_text(json.dumps({"prompts": {"system": "other"}, "position_prior": {}}))
+    with pytest.raises(BundleError, match="other prompts"):
+        Bundle.with_verifier(tiny_bundle, adapter, tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()

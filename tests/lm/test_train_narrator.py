@@ -27,7 +27,7 @@ OUTCOME = {c: {"grasped_part": part, "lifted": part != "none", "tipped": part ==
            for c, part in (("handle_lift", "handle"), ("rim_lift", "rim"), ("knocked_over", "none"))}
 
 
-def write_dataset(path, episodes=10, T=64, seed=0):
+def write_dataset(path, episodes=10, T=64, seed=0, canonical=None):
     rng = np.random.default_rng(seed)
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
@@ -43,8 +43,11 @@ def write_dataset(path, episodes=10, T=64, seed=0):
             g.attrs["num_samples"] = T
             g.attrs["behavior"] = cat
             g.attrs["source"] = "rollout"
-            g.attrs["segments"] = json.dumps([{"start": 0, "end": T, "phase": "grasp", "mode": cat,
-                                               "outcome": OUTCOME[cat], "narration": NARR[cat], "category": cat}])
+            segment = {"start": 0, "end": T, "phase": "grasp", "mode": cat, "outcome": OUTCOME[cat],
+                       "narration": NARR[cat], "category": cat}
+            if canonical:
+                segment["canonical_narration"] = canonical[cat]
+            g.attrs["segments"] = json.dumps([segment])
     return path
 
 
@@ -79,6 +82,16 @@ def test_vqa_windows_use_imagined_or_posterior_latents_split_by_episode(dataset,
     assert (oracle - train.latents[0]).abs().max() > 1e-4  # posterior of real frames != open-loop prior
     torch.testing.assert_close(oracle[0], train.latents[0][0])  # both start from the same posterior
     assert train.narrations[0] == NARR[train.categories[0]]
+
+
+def test_vqa_targets_are_the_canonical_phrasing_when_the_dataset_has_one(tmp_path):
+    from models.data import load_episodes
+
+    canonical = {c: f"canonical {c}" for c in NARR}
+    eps = load_episodes(write_dataset(tmp_path / "c.hdf5", episodes=3, canonical=canonical))
+    assert [w.narration for w in windows(eps)] == [canonical[c] for c in list(NARR)[:3]]
+    assert [w.narration for w in windows(load_episodes(write_dataset(tmp_path / "p.hdf5", episodes=3)))] == \
+        [NARR[c] for c in list(NARR)[:3]]
 
 
 @pytest.fixture(scope="module")

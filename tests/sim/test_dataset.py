@@ -89,7 +89,8 @@ def test_render_draws_an_episode_of_a_dataset_file(cup_file, tmp_path, capsys):
 
     out = tmp_path / "demo1.png"
     assert forewarn(["sim", "render", "--from", str(cup_file[0]), "--episode", "1", "--out", str(out)]) == 0
-    narration = json.loads(h5py.File(cup_file[0])["data/demo_1"].attrs["segments"])[0]["narration"]
-    assert narration in capsys.readouterr().out and out.stat().st_size > 1000
+    segment = json.loads(h5py.File(cup_file[0])["data/demo_1"].attrs["segments"])[0]
+    assert segment["narration"] in capsys.readouterr().out and out.stat().st_size > 1000
+    assert segment["canonical_narration"].startswith("The robot grasps the cup by the")  # demo 1: a grasp mode
     assert forewarn(["sim", "render", "--from", str(cup_file[0]), "--episode", "99", "--out", str(out)]) == 2
     assert "has no group data/demo_99" in capsys.readouterr().err

@@ -56,6 +56,8 @@ def test_narrations_have_several_phrasings_with_the_same_facts(cup_env, run_mode
     assert len(texts) >= 2
     height = f"{round(seg.outcome['lifted_height'] * 100)} cm"
     assert all("handle" in t and height in t and "inside the cup" not in t for t in texts), texts
+    canonical = cup_env.task.narrate("grasp", seg.outcome, None)
+    assert canonical in texts and canonical == cup_env.task.narrate("grasp", seg.outcome, None)
 
 
 def test_fork_resting_place_reads_bowl_or_table(fork_env):
