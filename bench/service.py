@@ -336,40 +336,47 @@ def main() -> int:
         results["aggregation_ms"]["tslearn"] = (time.perf_counter() - t0) * 1000
         results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
 
-    print_table(results)
+    md = report_markdown(results)
+    print("\n" + md)
     name = results["bundle_id"].split("@")[0] + (f"-{args.calibration}" if args.calibration else "")
     out = Path(args.out) if args.out else REPO / "bench" / "results" / f"service-{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
-    print(f"\nwrote {out}")
+    out.with_suffix(".md").write_text(md)
+    print(f"wrote {out} and {out.with_suffix('.md').name}")
     return 0
 
 
-def print_table(r: dict) -> None:
-    print(f"\n/steer N={r['n']} -> K={r['k']}, bundle {r['bundle_id']} ({r['bundle_origin']}), "
-          f"{r['torch_threads']} torch threads, choice calibration {r['choice_calibration']}")
-    head = f"{'transport':<14}{'e2e med':>9}{'e2e p95':>9}" + "".join(f"{s:>12}" for s in STAGES[:-1])
-    print(head + "   (server stage medians, ms)")
+def report_markdown(r: dict) -> str:
+    """The tables of a run as markdown: printed, and written next to the JSON."""
+    ms = lambda v: f"{v:.0f}"  # noqa: E731
+    out = [f"# /steer N={r['n']} -> K={r['k']}", "",
+           f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads, "
+           f"{r['cpu_count']} CPU cores, choice calibration {r['choice_calibration']}, {r['time']}.", "",
+           "## Latency by stage, in process, same bundle, alternating runs (median ms)", "",
+           "| pipeline | " + " | ".join(STAGES[1:]) + " |", "|---" * len(STAGES) + "|"]
+    for label, key in (("paper-style sequential baseline", "baseline_paper_style_ms"),
+                       ("FOREWARN service pipeline", "service_pipeline_inprocess_ms")):
+        out.append(f"| {label} | " + " | ".join(ms(r[key][s]["median"]) for s in STAGES[1:]) + " |")
+    out += ["", "Speed-up vs the sequential baseline: "
+            + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()) + ".", "",
+            "## End to end over each transport (ms; server stages are medians)", "",
+            "| transport | e2e median | e2e p95 | " + " | ".join(STAGES[:-1]) + " |", "|---" * (len(STAGES) + 2) + "|"]
     for name, t in r["transports"].items():
         e = t["end_to_end_ms"]
-        print(f"{name:<14}{e['median']:>9.1f}{e['p95']:>9.1f}"
-              + "".join(f"{t['server_ms'][s]['median']:>12.1f}" for s in STAGES[:-1]))
-    print(f"\n{'clients':<10}{'req/s':>8}{'lat med':>10}{'lat p95':>10}{'mean batch':>12}")
+        out.append(f"| {name} | {ms(e['median'])} | {ms(e['p95'])} | "
+                   + " | ".join(ms(t["server_ms"][s]["median"]) for s in STAGES[:-1]) + " |")
+    out += ["", "## Throughput", "", "| clients | req/s | latency median | latency p95 | mean batch |",
+            "|---|---|---|---|---|"]
     for t in r["throughput"]:
-        print(f"{t['concurrency']:<10}{t['throughput_per_s']:>8.2f}{t['latency_ms']['median']:>10.1f}"
-              f"{t['latency_ms']['p95']:>10.1f}{t['mean_batch_size']:>12.2f}")
-    print(f"\n{'pipeline (in process)':<28}" + "".join(f"{s:>12}" for s in STAGES[1:]))
-    for label, key in (("paper-style baseline", "baseline_paper_style_ms"),
-                       ("service", "service_pipeline_inprocess_ms")):
-        print(f"{label:<28}" + "".join(f"{r[key][s]['median']:>12.1f}" for s in STAGES[1:]))
-    print("speed-up vs the paper-style baseline: "
-          + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()))
+        out.append(f"| {t['concurrency']} | {t['throughput_per_s']:.2f} | {ms(t['latency_ms']['median'])} | "
+                   f"{ms(t['latency_ms']['p95'])} | {t['mean_batch_size']:.2f} |")
     a = r["aggregation_ms"]
-    line = f"aggregation N={r['n']}: ours {a['ours']:.1f} ms"
+    line = f"Aggregation of N={r['n']}: ours {a['ours']:.1f} ms"
     if "tslearn" in a:
         line += (f", tslearn {a['tslearn']:.0f} ms ({a['tslearn'] / a['ours']:.0f}x), "
                  f"ARI vs tslearn {a['ari_vs_tslearn']:.3f}")
-    print(line)
+    return "\n".join(out + ["", line + "."]) + "\n"
 
 
 if __name__ == "__main__":
