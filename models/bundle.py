@@ -2,7 +2,8 @@
 
     bundle.json              manifest: format, name, creation time, observation/action specs with
                              normalisation stats, world-model config, LM backbone reference, projector
-                             and LoRA config, verifier choice, prompt templates, sha256 of every file
+                             and LoRA config, verifier choice, prompt templates, sha256 of every file;
+                             storage_dtype "float16" when halved (`forewarn bundle half`)
     world_model.safetensors  + world_model.json
     projector.safetensors    latent_dim -> LM hidden
     adapter/                 the narrator LoRA (a standard peft adapter directory)
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import torch
 from safetensors import safe_open
+from safetensors.torch import save_file
 
 from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone, sha256_file
 from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM
@@ -154,6 +156,26 @@ class Bundle:
         manifest["verifier"] = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
                                 "position_prior": meta["position_prior"]}
         manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+        return _seal(tmp, manifest, out_dir)
+
+    @staticmethod
+    def halved(src: Path, out_dir: Path) -> Path:
+        """A copy of bundle `src` with every float32 tensor stored as float16: half the size on disk.
+        Loading casts back to the model's dtype (float32 on a CPU), so only the storage rounding
+        remains; `forewarn eval narration` on both copies shows what it costs."""
+        src, out_dir = Path(src), Path(out_dir)
+        manifest = Bundle.read_manifest(src)
+        tmp = out_dir.with_name(out_dir.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST))
+        for rel in manifest["files"]:
+            if rel.endswith(".safetensors"):
+                with safe_open(str(tmp / rel), "pt") as f:
+                    meta = f.metadata()
+                    state = {k: f.get_tensor(k) for k in f.keys()}
+                state = {k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}
+                save_file(state, str(tmp / rel), metadata=meta)
+        manifest["storage_dtype"] = "float16"
         return _seal(tmp, manifest, out_dir)
 
     # ------------------------------------------------------------------ loading

@@ -13,7 +13,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train-world-model": ("models.train_world_model", "train the RSSM world model on an HDF5 dataset"),
     "train-narrator": ("models.train_narrator", "train projector + LoRA narrator and write a bundle"),
     "train-verifier": ("models.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
-    "set-verifier": ("models.set_verifier", "give a bundle another verifier adapter (no narrator retraining)"),
+    "bundle": ("models.bundle_cli", "change a bundle: another verifier adapter, float16 storage"),
     "eval": ("models.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
     "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
     "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),

@@ -103,7 +103,7 @@ def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp
     (adapter / META_FILE).write_text(json.dumps({"prompts": manifest["lm"]["prompts"],
                                                  "position_prior": {"2": [0.5, -0.5]}}))
     out = tmp_path / "swapped"
-    assert forewarn(["set-verifier", "--bundle", str(tiny_bundle), "--verifier", str(adapter),
+    assert forewarn(["bundle", "set-verifier", "--bundle", str(tiny_bundle), "--verifier", str(adapter),
                      "--out", str(out)]) == 0
     old, new = Bundle.load(tiny_bundle, device="cpu"), Bundle.load(out, device="cpu")
     assert new.manifest["verifier"]["position_prior"] == {"2": [0.5, -0.5]}
@@ -116,3 +116,23 @@ def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp
     with pytest.raises(BundleError, match="other prompts"):
         Bundle.with_verifier(tiny_bundle, adapter, tmp_path / "refused")
     assert not (tmp_path / "refused").exists()
+
+
+def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_bundle, tmp_path):
+    from safetensors import safe_open
+
+    from service.cli import main as forewarn
+
+    out = tmp_path / "half"
+    assert forewarn(["bundle", "half", "--bundle", str(tiny_bundle), "--out", str(out)]) == 0
+    size = lambda d: sum(f.stat().st_size for f in d.rglob("*.safetensors"))  # noqa: E731
+    assert size(out) < 0.55 * size(tiny_bundle)
+    with safe_open(str(out / WEIGHTS_FILE), "pt") as f:
+        assert {f.get_tensor(k).dtype for k in f.keys()} <= {torch.float16, torch.int64, torch.bool}
+    full, half = Bundle.load(tiny_bundle, device="cpu"), Bundle.load(out, device="cpu")
+    assert half.manifest["storage_dtype"] == "float16"
+    assert next(half.world_model.parameters()).dtype == torch.float32  # cast back on load
+    task, narrations = "pick up the cup", ["it lifts the cup", "it drops the cup"]
+    torch.testing.assert_close(half.lm.judge(task, narrations), full.lm.judge(task, narrations), atol=2e-3, rtol=0)
+    latents = torch.randn(2, 16, full.world_model.latent_dim)
+    torch.testing.assert_close(half.lm.project(latents), full.lm.project(latents), atol=2e-2, rtol=1e-2)
