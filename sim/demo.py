@@ -21,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spec", default=None, help="spec name or file (default: the task's training spec)")
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds per steer request (CPU servers are slow)")
     p.add_argument("--out", type=Path, default=Path("bench/results/demo.png"))
     args = p.parse_args(argv)
 
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
 
     spec = load_spec(args.spec) if args.spec else next(s for s in shipped_specs(args.task) if s.split == "training")
     wm = WorldModel.load(args.bundle)
-    env, client = TabletopEnv(args.task), Client(args.server)
+    env, client = TabletopEnv(args.task), Client(args.server, timeout_s=args.timeout)
     policy = BasePolicy(env.task)
     rows, successes = [], 0
     print(f"task: {spec.description!r} ({spec.name}, {spec.split}); server {args.server}")
@@ -56,11 +57,12 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  {mark} [{i}] score {c['score']:.2f} x{len(c['members']):3d}  {c['narration']}")
                 if reply.get("abstain"):
                     print("  (abstain: no candidate judged acceptable; executing the best anyway)")
-                plan = np.asarray(reply["plan"], np.float32)
+                plan = np.array(reply["plan"], np.float32)  # a writable copy: torch refuses read-only buffers
                 seg = env.execute(plan, phase, record=True)
                 images = {c: torch.from_numpy(v)[None] for c, v in obs["images"].items()}
-                imagined = wm.decode(wm.imagine_plans(images, torch.from_numpy(obs["proprio"])[None],
-                                                      torch.from_numpy(plan)[None]))
+                with torch.inference_mode():
+                    imagined = wm.decode(wm.imagine_plans(images, torch.from_numpy(obs["proprio"])[None],
+                                                          torch.from_numpy(plan)[None]))
                 print(f"  outcome: {seg.category}")
                 rows.append({f"real {c}": seg.images[c] for c in seg.images}
                             | {f"imagined {c}": imagined[c][0].numpy() for c in imagined})

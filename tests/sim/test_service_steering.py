@@ -53,7 +53,7 @@ def service(tmp_path_factory):
             assert proc.poll() is None, f"forewarn serve exited with {proc.returncode}"
             assert time.monotonic() < deadline, "forewarn serve did not become ready"
             time.sleep(0.2)
-        yield {"http": url, "zenoh": f"zenoh:tcp/127.0.0.1:{zenoh_port}"}
+        yield {"http": url, "zenoh": f"zenoh:tcp/127.0.0.1:{zenoh_port}", "bundle": bundle}
     finally:
         proc.terminate()
         proc.wait(30)
@@ -85,3 +85,18 @@ def test_cli_evaluates_with_a_steering_service(service, tmp_path, capsys):
         assert phase["mode"] in {"handle", "rim", "knock"} and phase["category"] in CUP_CATEGORIES
         assert record["success"] == load_spec("cup_serve").succeeded(phase["outcome"])
     assert f"steer={service['http']}" in capsys.readouterr().out
+
+
+def test_demo_prints_each_decision_and_draws_imagined_against_real(service, tmp_path, capsys):
+    from sim.demo import main as demo
+
+    out = tmp_path / "demo.png"
+    assert demo(["--server", service["http"], "--bundle", str(service["bundle"]), "--trials", "1",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "trial 0 grasp: 100 plans ->" in text and "-> [" in text and "outcome: " in text
+    assert "0/1 successes" in text or "1/1 successes" in text
+    from PIL import Image
+
+    w, h = Image.open(out).size
+    assert w > 8 * 64 and h > 4 * 64  # 8 frames across; real and imagined rows for both cameras
