@@ -221,7 +221,7 @@ def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
     wm, lm = bundle.world_model, bundle.lm
     times = {}
     t0 = time.perf_counter()
-    modes, _ = aggregate_plans(req["plans"], k)
+    modes, _ = aggregate_plans(req["plans"], k, representative="mean")
     times["aggregate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     obs = req["observation"]

@@ -5,7 +5,9 @@ TimeSeriesKMeans(metric="dtw") and uses each cluster's average trajectory as the
 is the same algorithm (k-means++ seeding, DTW assignment, DBA barycenters as centroids), vectorised:
 the DTW of every (plan, centroid) pair is one wavefront over the anti-diagonals of the [N,K,T,T] cost
 tensor, and the DBA alignment paths of all plans are traced back together, so N=100, T=64, A=8, K=6
-takes tens of milliseconds in numpy instead of seconds.
+takes tens of milliseconds in numpy instead of seconds. Two departures, both measured in the Cup task
+(see aggregate_plans): dimensions are standardised before clustering, and a mode is the cluster's
+medoid rather than its average.
 """
 
 from __future__ import annotations
@@ -153,12 +155,31 @@ def dtw_kmeans(x: np.ndarray, k: int, seed: int = 0, max_iter: int = 30, dba_ite
     return labels, centroids, float(sq[np.arange(len(x)), labels].sum())
 
 
-def aggregate_plans(plans, k: int, seed: int = 0):
+REPRESENTATIVES = ("medoid", "mean")
+
+
+def standardize(x: np.ndarray) -> np.ndarray:
+    """Each action dimension to zero mean and unit spread over all plans and steps, so that the
+    distance weighs every dimension alike: in raw units one loose quaternion component (spread 0.46
+    against 0.03-0.08 m for positions in the Cup task) decides the clusters, and they mix modes.
+    Constant dimensions stay as they are (centred)."""
+    flat = x.reshape(-1, x.shape[-1])
+    scale = flat.std(0)
+    return (x - flat.mean(0)) / np.where(scale > 1e-8, scale, 1.0)
+
+
+def aggregate_plans(plans, k: int, seed: int = 0, representative: str = "medoid"):
     """N plans [N,T,A] -> (modes [K',T,A], labels [N]) with K' = min(k, N).
 
-    Modes are the per-cluster euclidean averages of the member plans (the paper's aggregated plan),
-    ordered by cluster size, largest first. With N <= k every plan is its own mode. Accepts numpy or
-    torch and answers in kind (torch: same dtype and device)."""
+    Plans are clustered by DTW k-means on standardised dimensions. Each mode is one plan per cluster,
+    ordered by cluster size, largest first: `medoid` (default) the member nearest the cluster's DTW
+    barycenter, so the plan imagined, judged and executed is one the policy actually sampled;
+    `mean` the per-cluster euclidean average of the members (the paper's aggregated plan), which
+    can fall between behaviours (in the Cup task, averaged handle grasps often tip the mug). With
+    N <= k every plan is its own mode. Accepts numpy or torch and answers in kind (torch: same dtype
+    and device)."""
+    if representative not in REPRESENTATIVES:
+        raise ValueError(f"representative must be one of {REPRESENTATIVES}, got {representative!r}")
     torch_in = type(plans).__module__.startswith("torch")
     x = (plans.detach().cpu().float().numpy() if torch_in else np.asarray(plans, dtype=np.float32))
     if x.ndim != 3 or x.shape[0] == 0 or x.shape[1] == 0:
@@ -171,13 +192,19 @@ def aggregate_plans(plans, k: int, seed: int = 0):
     if n <= k:
         modes, labels = x.copy(), np.arange(n)
     else:
-        labels, _, _ = dtw_kmeans(x, int(k), seed=seed)
+        z = standardize(x).astype(np.float32)
+        labels, barycenters, _ = dtw_kmeans(z, int(k), seed=seed)
         sizes = np.bincount(labels, minlength=k)
         order = np.argsort(-sizes, kind="stable")  # relabel: largest cluster first
         labels = np.argsort(order)[labels]
-        sums = np.zeros((k, *x.shape[1:]), dtype=np.float64)
-        np.add.at(sums, labels, x)
-        modes = (sums / sizes[order][:, None, None]).astype(np.float32)
+        if representative == "medoid":
+            dist = dtw_distance(z, barycenters[order])  # [N, K]
+            own = np.where(labels[:, None] == np.arange(k)[None], dist, np.inf)
+            modes = x[own.argmin(0)].copy()
+        else:
+            sums = np.zeros((k, *x.shape[1:]), dtype=np.float64)
+            np.add.at(sums, labels, x)
+            modes = (sums / sizes[order][:, None, None]).astype(np.float32)
     if torch_in:
         import torch
 

@@ -92,7 +92,8 @@ class Pipeline:
             if endpoint == "steer":
                 t0 = time.perf_counter()
                 k = req.k or self.settings.default_k
-                modes, labels = aggregate_plans(req.plans, k, seed=self.settings.aggregation_seed)
+                modes, labels = aggregate_plans(req.plans, k, seed=self.settings.aggregation_seed,
+                                                representative=self.settings.plan_representative)
                 cands[i], members[i] = modes, [np.flatnonzero(labels == c).tolist() for c in range(len(modes))]
                 stage[i]["aggregate"] = _ms(t0)
             elif req.plans is not None:

@@ -54,6 +54,9 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1)
     abstain_threshold: float = Field(0.5, ge=0, le=1, description="no candidate with p_success >= this: abstain")
     aggregation_seed: int = 0
+    plan_representative: Literal["medoid", "mean"] = Field(
+        "medoid", description="each mode's plan: the member nearest its cluster's DTW barycenter (a plan the "
+                              "policy sampled), or the members' average (the paper's)")
     warmup: bool = True
     drain_timeout_s: float = Field(30.0, ge=0)
     narration_tokens: int = Field(32, ge=1, le=256)

@@ -10,7 +10,7 @@ from tslearn.barycenters import dtw_barycenter_averaging
 from tslearn.clustering import TimeSeriesKMeans
 from tslearn.metrics import cdist_dtw
 
-from models.aggregate import _dba_step, aggregate_plans, dtw_distance
+from models.aggregate import _dba_step, aggregate_plans, dtw_distance, dtw_kmeans
 
 
 @pytest.mark.parametrize("n, t, k, s", [(7, 20, 3, 20), (5, 15, 2, 11), (4, 9, 3, 1), (2, 1, 2, 5)])
@@ -36,15 +36,33 @@ def test_clusters_agree_with_tslearn_timeserieskmeans(rng, make):
     assert adjusted_rand_score(truth, labels) >= 0.9
 
 
-def test_modes_are_the_member_averages_largest_cluster_first(rng, make):
+def test_modes_are_member_plans_or_averages_largest_cluster_first(rng, make):
     plans, _ = make.plans(rng, n=30, modes=3)
     plans = np.concatenate([plans, plans[:5] + 0.001])  # make mode sizes unequal
-    modes, labels = aggregate_plans(plans, 3)
-    assert modes.shape == (3, 64, 8) and labels.shape == (35,)
+    medoids, labels = aggregate_plans(plans, 3)
+    means, mean_labels = aggregate_plans(plans, 3, representative="mean")
+    np.testing.assert_array_equal(labels, mean_labels)
+    assert medoids.shape == (3, 64, 8) and labels.shape == (35,)
     sizes = np.bincount(labels, minlength=3)
     assert list(sizes) == sorted(sizes, reverse=True)
     for c in range(3):
-        np.testing.assert_allclose(modes[c], plans[labels == c].mean(0), atol=1e-5)
+        members = plans[labels == c]
+        assert np.abs(members - medoids[c][None]).max(axis=(1, 2)).min() == 0  # one of its own members
+        np.testing.assert_allclose(means[c], members.mean(0), atol=1e-5)
+    with pytest.raises(ValueError, match="representative"):
+        aggregate_plans(plans, 3, representative="centroid")
+
+
+def test_a_loose_dimension_does_not_decide_the_clusters(rng, make):
+    """As in the Cup task: the modes differ in small position offsets while one orientation component
+    varies ten times more from sample to sample, independently of the mode."""
+    plans, truth = make.plans(rng, n=60, modes=3, noise=0.02)
+    plans *= 0.1
+    plans[..., 6] = rng.normal(0, 0.5, size=(60, 1))
+    raw_labels = dtw_kmeans(plans, 3, seed=0)[0]
+    assert adjusted_rand_score(truth, raw_labels) < 0.5  # unscaled, the loose dimension decides
+    _, labels = aggregate_plans(plans, 3)
+    assert adjusted_rand_score(truth, labels) >= 0.95
 
 
 def test_same_seed_same_answer_and_torch_in_torch_out(rng, make):
