@@ -29,7 +29,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone, sha256_file
-from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM
+from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM, portable_adapter_config
 from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
 
 FORMAT = "forewarn-bundle"
@@ -152,6 +152,7 @@ class Bundle:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(VERIFIER_DIR, MANIFEST))
         shutil.copytree(verifier_dir, tmp / VERIFIER_DIR, ignore=shutil.ignore_patterns(META_FILE))
+        portable_adapter_config(tmp / VERIFIER_DIR)
         manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
         manifest["verifier"] = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
                                 "position_prior": meta["position_prior"]}

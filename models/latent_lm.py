@@ -14,6 +14,7 @@ reads the option labels' log-likelihood at the last position."""
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import string
 from collections.abc import Sequence
@@ -84,6 +85,16 @@ def _check_options(task: str, narrations: Sequence[str]) -> None:
         raise ValueError("task: must be a non-empty string")
     if not 1 <= len(narrations) <= len(LABELS):
         raise ValueError(f"narrations: need 1..{len(LABELS)} candidates, got {len(narrations)}")
+
+
+def portable_adapter_config(adapter_dir: Path) -> None:
+    """peft records the backbone's local directory in adapter_config.json; keep only its name, so a
+    bundle names no path of the machine it was trained on (loading passes the backbone itself)."""
+    path = Path(adapter_dir) / "adapter_config.json"
+    cfg = json.loads(path.read_text())
+    if cfg.get("base_model_name_or_path"):
+        cfg["base_model_name_or_path"] = Path(cfg["base_model_name_or_path"]).name
+    path.write_text(json.dumps(cfg, indent=2))
 
 
 class LatentLM(nn.Module):
@@ -171,6 +182,9 @@ class LatentLM(nn.Module):
         shutil.rmtree(out_dir, ignore_errors=True)
         src.rename(out_dir)
         shutil.rmtree(tmp, ignore_errors=True)
+        portable_adapter_config(out_dir)
+
+
 
     def merge(self) -> None:
         """Fold the narrator into the backbone weights for faster serving; only possible when the

@@ -35,10 +35,18 @@ def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
         yield list(itertools.islice(choices, choice_per_batch)), list(itertools.islice(judges, judge_per_batch))
 
 
+def _load_weights(lm: LatentLM, adapter_dir: Path) -> None:
+    from peft import set_peft_model_state_dict
+    from safetensors.torch import load_file
+
+    set_peft_model_state_dict(lm.model, load_file(str(adapter_dir / "adapter_model.safetensors")),
+                              adapter_name="verifier")
+
+
 def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, max_steps: int | None = None,
           lr: float = 1e-3, choice_per_batch: int = 1, judge_per_batch: int = 6, val_every: int = 30,
           n_val: int = 32, n_prior: int = 60, first_layer: int | None = None, seed: int = 0,
-          device: str | None = None) -> dict:
+          device: str | None = None, init: Path | None = None) -> dict:
     """Judge items dominate the mix: a judge item costs half a choice item and the judgement is what
     the default choose() method reads (SmolLM2-135M learns it within ~40 steps, while binding option
     letters to their contents takes far longer than a CPU session)."""
@@ -49,8 +57,15 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
     model, tokenizer = load_backbone(backbone, device)
     n_layers = model.config.num_hidden_layers
     # LoRA on the upper half only: the backward pass stops there, 1.5x faster steps on a CPU
-    lora = LoraSettings(first_layer=n_layers // 2 if first_layer is None else first_layer)
+    if init is not None:  # go on from an earlier adapter: its LoRA layout, then its weights
+        from peft import LoraConfig
+
+        lora = LoraSettings.from_peft(LoraConfig.from_pretrained(str(init)))
+    else:
+        lora = LoraSettings(first_layer=n_layers // 2 if first_layer is None else first_layer)
     lm = LatentLM.create(model, tokenizer, latent_dim=1, adapters=("verifier",), lora=lora)
+    if init is not None:
+        _load_weights(lm, Path(init))
     params = [p for p in lm.model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
     val_choice = list(choice_items("seen", n_val, seed + 1000))
@@ -105,11 +120,7 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
     if not history or history[-1].get("step") != step or "val_judge_accuracy" not in history[-1]:
         validate()
     # the best adapter's weights back in, then what it prefers by position alone, for "prior" calibration
-    from peft import set_peft_model_state_dict
-    from safetensors.torch import load_file
-
-    set_peft_model_state_dict(lm.model, load_file(str(best_dir / "adapter_model.safetensors")),
-                              adapter_name="verifier")
+    _load_weights(lm, best_dir)
     prior = lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", n_prior, seed + 3000)])
     (best_dir / META_FILE).write_text(json.dumps({"prompts": lm.prompts, "position_prior": prior}, indent=2))
     report = {"backbone": backbone, "steps": step, "train_seconds": round(time.time() - t0, 1), "lr": lr,
@@ -128,6 +139,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--first-layer", type=int, help="adapt layers from this one up (default: the upper half)")
     p.add_argument("--val-items", type=int, default=32, help="validation items of each kind (seen phrasings)")
+    p.add_argument("--init", type=Path, help="continue from this verifier adapter (an earlier run's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
@@ -136,7 +148,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.backbone, args.minutes, args.steps, args.lr, n_val=args.val_items,
-                   first_layer=args.first_layer, seed=args.seed, device=args.device)
+                   first_layer=args.first_layer, seed=args.seed, device=args.device, init=args.init)
     print(f"{report['steps']} steps; best mean validation accuracy {report['best']['val_mean_accuracy']:.3f}; "
           f"wrote {args.out}/verifier_adapter and verifier_report.json "
           f"(evaluate: forewarn eval choice --verifier-adapter {args.out}/verifier_adapter)")

@@ -136,3 +136,9 @@ def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_b
     torch.testing.assert_close(half.lm.judge(task, narrations), full.lm.judge(task, narrations), atol=2e-3, rtol=0)
     latents = torch.randn(2, 16, full.world_model.latent_dim)
     torch.testing.assert_close(half.lm.project(latents), full.lm.project(latents), atol=2e-2, rtol=1e-2)
+
+
+def test_adapter_configs_name_the_backbone_not_a_local_path(tiny_bundle):
+    for adapter in ("adapter", "verifier_adapter"):
+        cfg = json.loads((tiny_bundle / adapter / "adapter_config.json").read_text())
+        assert "/" not in (cfg.get("base_model_name_or_path") or ""), cfg["base_model_name_or_path"]
