@@ -272,7 +272,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
         s.add_argument("--threads", type=int, help="torch CPU threads")
-        s.add_argument("--json", type=Path, help="also write the results here")
+        s.add_argument("--json", type=Path, help="also write the results here (and a .md table beside it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -282,6 +282,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
+        if "markdown" in result:
+            args.json.with_suffix(".md").write_text(result["markdown"])
     return 0
 
 
@@ -327,6 +329,8 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int, batch: in
 def run_narration(args) -> dict:
     reports = [narration_report(p, args.data, args.episodes) for p in args.bundle]
     table = {}
+    lines = [f"# Narration GT accuracy, {reports[0]['task']} ({reports[0]['windows']} held-out test windows "
+             "per bundle)", "", "| method | mean | std | seeds | per seed |", "|---|---|---|---|---|"]
     for trained in ("imagined", "oracle"):
         for kind in ("imagined", "oracle"):
             accs = [r[kind]["gt_accuracy"] for r in reports if r["trained_on"] == trained]
@@ -334,10 +338,11 @@ def run_narration(args) -> dict:
                 name = {"imagined": "FOREWARN", "oracle": "FOREWARN-Oracle"}[trained]
                 row = f"{name} (trained on {trained}, evaluated on {kind} latents)"
                 table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs)}
-    print(f"narration GT accuracy on {reports[0]['task']} ({reports[0]['windows']} test windows per bundle)")
-    for row, v in table.items():
-        print(f"  {row:70s} {v['mean']:.3f} +- {v['std']:.3f}  ({v['seeds']} seeds)")
-    return {"table": table, "bundles": reports}
+                lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
+                             + ", ".join(f"{a:.2f}" for a in accs) + " |")
+    markdown = "\n".join(lines) + "\n"
+    print(markdown)
+    return {"table": table, "bundles": reports, "markdown": markdown}
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ def _load_weights(lm: LatentLM, adapter_dir: Path) -> None:
 
 
 def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, max_steps: int | None = None,
-          lr: float = 1e-3, choice_per_batch: int = 1, judge_per_batch: int = 6, val_every: int = 30,
+          lr: float = 1e-3, choice_per_batch: int = 1, judge_per_batch: int = 8, val_every: int = 30,
           n_val: int = 32, n_prior: int = 60, first_layer: int | None = None, seed: int = 0,
           device: str | None = None, init: Path | None = None) -> dict:
     """Judge items dominate the mix: a judge item costs half a choice item and the judgement is what

@@ -387,9 +387,10 @@ def _applicable(kind: str, thing: Thing, place: bool) -> bool:
 CONNECTIVES = ("but ", "and ", "while ", "with ", "so that ", "without ")
 
 
-def sample_task(rng: random.Random, split: str) -> Task:
-    """A random task. 'train' and 'seen' use only the train phrasings; 'unseen' uses at least one
-    held-out phrasing (constraint, hazard word, goal, lead or join) and otherwise any."""
+def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> Task:
+    """A random task (about `thing`, when given). 'train' and 'seen' use only the train phrasings;
+    'unseen' uses at least one held-out phrasing (constraint, hazard word, goal, lead or join) and
+    otherwise any."""
     while True:
         used_unseen = False
 
@@ -402,7 +403,7 @@ def sample_task(rng: random.Random, split: str) -> Task:
             used_unseen |= choice.split == U
             return choice.text
 
-        thing = THINGS[rng.choice(sorted(THINGS))]
+        thing = thing or THINGS[rng.choice(sorted(THINGS))]
         obj = rng.choice(thing.names)
         target = rng.choice([t for t in TARGETS if t != obj])
         place = rng.random() < 0.35
@@ -522,24 +523,45 @@ def choice_items(split: str, n: int, seed: int, k_range: tuple[int, int] = (2, 6
             yield item
 
 
+def _outcomes(task: Task, phase: str) -> list[Outcome]:
+    return pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+
+
+def _judged(task: Task, o: Outcome, ok: bool, rng: random.Random) -> JudgeItem:
+    return JudgeItem(task.description, narrate(o, task.thing, _narrated_name(task, rng), task.target, rng), ok,
+                     task.split, task.source)
+
+
 def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
-    """Balanced success/failure narrations, one per item; most failures violate a constraint."""
+    """Balanced success/failure narrations in contrasting groups, so that neither the narration nor the
+    task alone gives the answer away: under one task a success and a failure, most often a constraint
+    violation (a clumsy failure, a drop or a miss, is easy to reject without reading the task); then
+    that same violating behaviour under another task about the same object, which it fulfils, with a
+    failure of that task."""
     rng = random.Random(f"judge-{split}-{seed}")
     made = 0
     while made < n:
         task = sample_task(rng, split)
         phase = _phase(task, rng)
-        outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
-        want = made % 2 == 0
-        pool = [o for o in outcomes if task.success(o) == want]
-        hard = [o for o in pool if not want and task.goal_reached(o)]  # constraint violations, see _candidates
-        if hard and rng.random() < 0.75:
-            pool = hard
-        if pool:
-            o = rng.choice(pool)
+        outcomes = _outcomes(task, phase)
+        good = [o for o in outcomes if task.success(o)]
+        bad = [o for o in outcomes if not task.success(o)]
+        if not good or not bad:
+            continue
+        hard = [o for o in bad if task.goal_reached(o)]
+        o_bad = rng.choice(hard if hard and rng.random() < 0.75 else bad)
+        group = [_judged(task, rng.choice(good), True, rng), _judged(task, o_bad, False, rng)]
+        for _ in range(20):  # another task on the same object that this behaviour fulfils
+            other = sample_task(rng, split, task.thing)
+            if phase == "place" and not other.place or not other.success(o_bad):
+                continue
+            fails = [o for o in _outcomes(other, phase) if not other.success(o)]
+            if fails:
+                group += [_judged(other, o_bad, True, rng), _judged(other, rng.choice(fails), False, rng)]
+                break
+        for item in group[:n - made]:
             made += 1
-            yield JudgeItem(task.description, narrate(o, task.thing, _narrated_name(task, rng), task.target, rng), want,
-                            task.split, task.source)
+            yield item
 
 
 def paper_choice_items(name: str, n: int, seed: int, k: int = 6) -> list[ChoiceItem]:
