@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default bundles from nothing, with the project's own commands and fixed seeds:
 # sim dataset -> world model (small preset) -> verifier -> narrator + bundle -> evaluation tables.
-# On the 2-core CPU this takes about an hour per task; pass TASKS="cup" to build one.
+# On the 2-core CPU this takes about an hour per task; pass TASKS="cup" to build one. Run nothing else
+# meanwhile: two torch processes on two cores slow each other down several times.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TASKS=${TASKS:-"cup fork"}
@@ -13,7 +14,7 @@ training_spec() { case "$1" in cup) echo cup_serve ;; fork) echo fork_sanitation
 
 # the verifier is task-agnostic: one adapter, trained on the procedural corpus, serves every bundle
 [ -f runs/verifier/verifier_adapter/forewarn_verifier.json ] ||
-  fw train-verifier --out runs/verifier --minutes 18 --threads 1 --seed "$SEED"
+  fw train-verifier --out runs/verifier --minutes 25 --threads 2 --seed "$SEED"
 
 for task in $TASKS; do
   [ -f "data/$task.hdf5" ] || fw sim generate --task "$task" --episodes 350 --seed "$SEED" --out "data/$task.hdf5"
@@ -22,7 +23,7 @@ for task in $TASKS; do
     fw train-world-model --data "data/$task.hdf5" --preset small --steps "$steps" --threads 1 --seed "$SEED" \
       --out "runs/$task/world_model"
   fw train-narrator --data "data/$task.hdf5" --world-model "runs/$task/world_model" --seed "$SEED" \
-    --verifier runs/verifier/verifier_adapter --minutes 15 --threads 1 --val-every 12 --out "bundles/$task"
+    --verifier runs/verifier/verifier_adapter --minutes 12 --threads 2 --val-every 16 --out "bundles/$task"
   fw sim train-classifier --data "data/$task.hdf5" --world-model "runs/$task/world_model" \
     --spec "$(training_spec "$task")" --out "runs/$task/classifier" --epochs 40
   .venv/bin/python bench/paper_tables.py --task "$task" --bundle "bundles/$task" \

@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -31,10 +32,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_service(bundle: Path, port: int) -> subprocess.Popen:
+def start_service(bundle: Path, port: int, threads: int) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host",
                              "127.0.0.1", "--port", str(port), "--no-zenoh", "--log-format", "text",
-                             "--log-level", "WARNING", "--torch-threads", "1"],
+                             "--log-level", "WARNING", "--torch-threads", str(threads)],
                             env={**os.environ, "FOREWARN_MAX_PLANS": "256"})
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -67,6 +68,10 @@ def steering(task: str, specs, choosers: dict[str, str], trials: int, service_tr
             rows.append({"spec": spec.name, "split": spec.split, "method": label, "trials": r["trials"],
                          "successes": r["successes"], "success_rate": r["success_rate"], "ci95": r["ci95"],
                          "seconds": r["seconds"]})
+            timings = [p["timings_ms"] for rec in r["records"] for p in rec["phases"] if p.get("timings_ms")]
+            if timings:  # the service's own stage times of every decision in the closed loop
+                rows[-1]["decisions"] = len(timings)
+                rows[-1]["timings_ms_median"] = {k: statistics.median(t[k] for t in timings) for k in timings[0]}
             print(f"{spec.name:18} {label:26} {r['successes']:3d}/{r['trials']} = {r['success_rate']:.2f} "
                   f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]", flush=True)
     return rows
@@ -120,6 +125,11 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
             lo, hi = r["ci95"]
             cells.append(f"{r['success_rate']:.2f} ({r['successes']}/{r['trials']}; {lo:.2f}-{hi:.2f})")
         out.append(f"| {m} | " + " | ".join(cells) + " |")
+    for r in steer_rows:
+        if "timings_ms_median" in r:
+            t = r["timings_ms_median"]
+            out.append(f"\n{r['method']} on {r['spec']}: median of {r['decisions']} decisions, ms: "
+                       + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
     out += ["", "# failure monitor (held-out test episodes, narrations from imagined latents)", "",
             "| spec | windows | positives | accuracy | TPR | TNR |", "|---|---|---|---|---|---|"]
     for r in monitor_rows:
@@ -141,6 +151,8 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threshold", type=float, default=0.5, help="judge p_success >= this is 'acceptable'")
     p.add_argument("--skip-monitor", action="store_true")
+    # one by default: on a shared 2-core machine a second thread spins against other work (10x slower)
+    p.add_argument("--torch-threads", type=int, default=1, help="the served bundle's torch threads")
     p.add_argument("--deadline-ms", type=float, default=60_000, help="per steer request (60 s at most)")
     args = p.parse_args()
 
@@ -148,7 +160,7 @@ def main() -> int:
 
     specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
     port = free_port()
-    service = start_service(args.bundle, port)
+    service = start_service(args.bundle, port, args.torch_threads)
     try:
         choosers = {"base policy": "base", "FOREWARN": f"http://127.0.0.1:{port}"}
         if args.classifier:
@@ -165,7 +177,7 @@ def main() -> int:
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
     meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,
-            "machine": f"{os.cpu_count()} CPU cores"}
+            "machine": f"{os.cpu_count()} CPU cores", "torch_threads": args.torch_threads}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"paper_tables_{args.task}.json").write_text(
         json.dumps({"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows}, indent=1))
