@@ -65,6 +65,8 @@ def _verifier_from_spec(spec: dict, prompts: dict) -> str | ChatVerifier:
 
 def _seal(tmp: Path, manifest: dict, out_dir: Path) -> Path:
     """Hash every file into the manifest, write it, and move the finished directory into place."""
+    for config in tmp.rglob("adapter_config.json"):
+        portable_adapter_config(config.parent)
     manifest["files"] = _hash_tree(tmp)
     manifest["id"] = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()[:12]
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
@@ -152,7 +154,6 @@ class Bundle:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(VERIFIER_DIR, MANIFEST))
         shutil.copytree(verifier_dir, tmp / VERIFIER_DIR, ignore=shutil.ignore_patterns(META_FILE))
-        portable_adapter_config(tmp / VERIFIER_DIR)
         manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
         manifest["verifier"] = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
                                 "position_prior": meta["position_prior"]}

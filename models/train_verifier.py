@@ -139,6 +139,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--first-layer", type=int, help="adapt layers from this one up (default: the upper half)")
     p.add_argument("--val-items", type=int, default=32, help="validation items of each kind (seen phrasings)")
+    p.add_argument("--choice-items", type=int, default=1,
+                   help="multiple-choice items per step (0: judge only, which the default choose() reads)")
+    p.add_argument("--judge-items", type=int, default=8, help="judge items per step")
     p.add_argument("--init", type=Path, help="continue from this verifier adapter (an earlier run's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
@@ -148,7 +151,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.backbone, args.minutes, args.steps, args.lr, n_val=args.val_items,
-                   first_layer=args.first_layer, seed=args.seed, device=args.device, init=args.init)
+                   first_layer=args.first_layer, seed=args.seed, device=args.device, init=args.init,
+                   choice_per_batch=args.choice_items, judge_per_batch=args.judge_items)
     print(f"{report['steps']} steps; best mean validation accuracy {report['best']['val_mean_accuracy']:.3f}; "
           f"wrote {args.out}/verifier_adapter and verifier_report.json "
           f"(evaluate: forewarn eval choice --verifier-adapter {args.out}/verifier_adapter)")

@@ -91,7 +91,8 @@ def test_steer_answers_the_design_response(server, rng, make, media):
     assert members == list(range(12))  # the modes partition the input plans
     chosen = doc["candidates"][doc["chosen"]]
     np.testing.assert_allclose(np.asarray(doc["plan"]), np.asarray(chosen["plan"]))
-    np.testing.assert_allclose(np.asarray(chosen["plan"]), body["plans"][chosen["members"]].mean(0), atol=1e-5)
+    # the chosen plan is one of its mode's own member plans (the medoid), as sampled by the policy
+    assert any(np.array_equal(np.asarray(chosen["plan"], np.float32), body["plans"][i]) for i in chosen["members"])
     scores = [c["score"] for c in doc["candidates"]]
     assert doc["chosen"] == int(np.argmax(scores)) and abs(sum(scores) - 1) < 1e-4
     assert doc["abstain"] == (not any(c["p_success"] >= doc["threshold"] for c in doc["candidates"]))
@@ -342,3 +343,11 @@ def test_concurrent_requests_are_batched_and_answer_as_sequential_ones(server, r
                                    atol=1e-4)
         np.testing.assert_allclose([c["p_success"] for c in con["candidates"]],
                                    [c["p_success"] for c in seq["candidates"]], atol=1e-4)
+
+
+def test_plan_representative_mean_returns_the_members_average(make_server, rng, make):
+    srv = make_server(plan_representative="mean")
+    body = make.steer(rng, n=12, k=3)
+    doc = decoded(post(srv.url, "/steer", body))
+    for c in doc["candidates"]:
+        np.testing.assert_allclose(np.asarray(c["plan"]), body["plans"][c["members"]].mean(0), atol=1e-5)
