@@ -29,3 +29,13 @@ for task in $TASKS; do
   .venv/bin/python bench/paper_tables.py --task "$task" --bundle "bundles/$task" \
     --classifier "runs/$task/classifier" --trials 20 --seed "$SEED"
 done
+
+# the narration table: three narrator seeds on Cup (seed 0 is the shipped bundle), 6 epochs each
+for s in 1 2; do
+  fw train-narrator --data data/cup.hdf5 --world-model runs/cup/world_model --seed "$s" \
+    --verifier runs/verifier/verifier_adapter --epochs 6 --minutes 30 --threads 1 --val-every 16 \
+    --out "runs/cup/narrator-s$s"
+done
+fw eval narration --bundle bundles/cup runs/cup/narrator-s1 runs/cup/narrator-s2 --data data/cup.hdf5 \
+  --json bench/results/narration_cup.json
+fw eval narration --bundle bundles/fork --data data/fork.hdf5 --json bench/results/narration_fork.json
