@@ -130,8 +130,9 @@ def _kmeans_pp(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def dtw_kmeans(x: np.ndarray, k: int, seed: int = 0, max_iter: int = 30, dba_iter: int = 2
-               ) -> tuple[np.ndarray, np.ndarray, float]:
-    """DTW k-means of [N,T,A] series into k clusters -> (labels [N], barycenters [k,T,A], inertia)."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DTW k-means of [N,T,A] series into k clusters -> (labels [N], barycenters [k,T,A], squared DTW
+    distances of every series to every barycenter [N,k])."""
     rng = np.random.default_rng(seed)
     centroids = _kmeans_pp(x, k, rng)
     labels = np.full(len(x), -1)
@@ -152,7 +153,7 @@ def dtw_kmeans(x: np.ndarray, k: int, seed: int = 0, max_iter: int = 30, dba_ite
             centroids = _dba_step(x, centroids, labels)
     if not converged:  # the distances to the last centroids
         sq = dtw_accumulate(pairwise_cost(x, centroids))[0].T
-    return labels, centroids, float(sq[np.arange(len(x)), labels].sum())
+    return labels, centroids, sq
 
 
 REPRESENTATIVES = ("medoid", "mean")
@@ -193,13 +194,12 @@ def aggregate_plans(plans, k: int, seed: int = 0, representative: str = "medoid"
         modes, labels = x.copy(), np.arange(n)
     else:
         z = standardize(x).astype(np.float32)
-        labels, barycenters, _ = dtw_kmeans(z, int(k), seed=seed)
+        labels, _, sq = dtw_kmeans(z, int(k), seed=seed)
         sizes = np.bincount(labels, minlength=k)
         order = np.argsort(-sizes, kind="stable")  # relabel: largest cluster first
         labels = np.argsort(order)[labels]
         if representative == "medoid":
-            dist = dtw_distance(z, barycenters[order])  # [N, K]
-            own = np.where(labels[:, None] == np.arange(k)[None], dist, np.inf)
+            own = np.where(labels[:, None] == np.arange(k)[None], sq[:, order], np.inf)  # [N, K]
             modes = x[own.argmin(0)].copy()
         else:
             sums = np.zeros((k, *x.shape[1:]), dtype=np.float64)

@@ -63,6 +63,13 @@ def _verifier_from_spec(spec: dict, prompts: dict) -> str | ChatVerifier:
     raise BundleError(f"verifier.kind: {kind!r} is not one of {[*VERIFIER_KINDS, 'openai']}")
 
 
+def _scratch(out_dir: Path) -> Path:
+    """The directory a bundle is assembled in before _seal moves it to out_dir (stale ones removed)."""
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return tmp
+
+
 def _seal(tmp: Path, manifest: dict, out_dir: Path) -> Path:
     """Hash every file into the manifest, write it, and move the finished directory into place."""
     for config in tmp.rglob("adapter_config.json"):
@@ -97,8 +104,7 @@ class Bundle:
         backbone/ and referenced relatively. `verifier` defaults to the verifier adapter when `lm` has
         one, else the narrator."""
         out_dir = Path(out_dir)
-        tmp = out_dir.with_name(out_dir.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = _scratch(out_dir)
         tmp.mkdir(parents=True)
         world_model.save(tmp)
         lm.save_projector(tmp / PROJECTOR_FILE)
@@ -140,18 +146,17 @@ class Bundle:
         upgrades existing bundles without retraining their narrators. It must have been trained with the
         bundle's prompts: the narrator shares the system prompt, and the verifier only answers well
         with the prompts it learnt."""
-        from models.train_verifier import META_FILE
+        from models.train_verifier import META_FILE, read_verifier_meta
 
         src, verifier_dir, out_dir = Path(src), Path(verifier_dir), Path(out_dir)
         manifest = Bundle.read_manifest(src)
-        meta_path = verifier_dir / META_FILE
-        if not meta_path.is_file():
-            raise BundleError(f"{verifier_dir}: {META_FILE} missing (not a models.train_verifier adapter)")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = read_verifier_meta(verifier_dir)
+        except FileNotFoundError as e:
+            raise BundleError(str(e)) from None
         if meta.get("prompts") != manifest["lm"].get("prompts"):
             raise BundleError(f"{verifier_dir}: trained with other prompts than the bundle {src}'s")
-        tmp = out_dir.with_name(out_dir.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = _scratch(out_dir)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(VERIFIER_DIR, MANIFEST))
         shutil.copytree(verifier_dir, tmp / VERIFIER_DIR, ignore=shutil.ignore_patterns(META_FILE))
         manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
@@ -167,8 +172,7 @@ class Bundle:
         remains; `forewarn eval narration` on both copies shows what it costs."""
         src, out_dir = Path(src), Path(out_dir)
         manifest = Bundle.read_manifest(src)
-        tmp = out_dir.with_name(out_dir.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
+        tmp = _scratch(out_dir)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST))
         for rel in manifest["files"]:
             if rel.endswith(".safetensors"):

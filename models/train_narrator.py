@@ -11,7 +11,6 @@ is copied into the bundle; without one the bundle's verifier is the zero-shot ba
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ from models.backbone import DEFAULT_BACKBONE, load_backbone, sha256_file
 from models.bundle import Bundle
 from models.data import DataFileError
 from models.latent_lm import LatentLM, LoraSettings
-from models.train_verifier import META_FILE
+from models.train_verifier import read_verifier_meta
 from models.vqa import VQASet, build_vqa
 from models.world_model import WorldModel
 
@@ -101,10 +100,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         raise DataFileError(f"{data}: too few episodes for a train/validation split")
     prompts = None
     if verifier is not None:
-        meta_path = Path(verifier) / META_FILE
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"--verifier {verifier}: {META_FILE} missing (train it with models.train_verifier)")
-        meta = json.loads(meta_path.read_text())
+        meta = read_verifier_meta(verifier)
         prompts = meta["prompts"]  # the verifier only answers well with the prompts it was trained on
     model, tokenizer = load_backbone(backbone, device)
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)

@@ -35,6 +35,14 @@ def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
         yield list(itertools.islice(choices, choice_per_batch)), list(itertools.islice(judges, judge_per_batch))
 
 
+def read_verifier_meta(adapter_dir: Path) -> dict:
+    """The prompts a verifier adapter was trained with and its position prior (written next to it)."""
+    path = Path(adapter_dir) / META_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{adapter_dir}: {META_FILE} missing (not a train-verifier adapter)")
+    return json.loads(path.read_text())
+
+
 def _load_weights(lm: LatentLM, adapter_dir: Path) -> None:
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file

@@ -488,8 +488,12 @@ def _narrated_name(task: Task, rng: random.Random) -> str:
     return task.obj if rng.random() < 0.6 else rng.choice(task.thing.names)
 
 
+def _outcomes(task: Task, phase: str) -> list[Outcome]:
+    return pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+
+
 def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceItem | None:
-    outcomes = pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+    outcomes = _outcomes(task, phase)
     good = [o for o in outcomes if task.success(o)]
     bad = [o for o in outcomes if not task.success(o)]
     if not good or not bad:
@@ -521,10 +525,6 @@ def choice_items(split: str, n: int, seed: int, k_range: tuple[int, int] = (2, 6
         if item:
             made += 1
             yield item
-
-
-def _outcomes(task: Task, phase: str) -> list[Outcome]:
-    return pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
 
 
 def _judged(task: Task, o: Outcome, ok: bool, rng: random.Random) -> JudgeItem:
