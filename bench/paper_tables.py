@@ -81,9 +81,9 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
     import torch
 
     from models.bundle import Bundle
-    from models.data import load_episodes
-    from models.vqa import build_vqa
     from sim.classifier_baseline import success_labels
+    from training.data import load_episodes
+    from training.vqa import build_vqa
 
     bundle = Bundle.load(bundle_dir)
     split_seed = int(bundle.manifest.get("training", {}).get("seed", 0))
@@ -92,7 +92,7 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
     narrations = []
     with torch.no_grad():
         for i in range(0, len(test), 8):
-            narrations += bundle.lm.narrate(test.latents[i:i + 8])
+            narrations += bundle.narrator.narrate(test.latents[i:i + 8])
     rows = []
     for spec in specs:
         labels, seen = [], {}
@@ -100,7 +100,8 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
             idx = seen.get(name, 0)
             labels.append(success_labels([episodes[name]], spec)[idx])
             seen[name] = idx + 1
-        p = torch.cat([bundle.lm.judge(spec.description, narrations[i:i + 8]) for i in range(0, len(narrations), 8)])
+        p = torch.cat([bundle.verifier.judge(spec.description, narrations[i:i + 8])
+                       for i in range(0, len(narrations), 8)])
         pred = (p >= threshold).long().tolist()
         tp = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 1)
         tn = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 0)

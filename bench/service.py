@@ -64,7 +64,7 @@ def timing_bundle(out: Path) -> Path:
     LoRA adapters and projector. Its answers mean nothing; its timings are those of a trained one."""
     from models.backbone import DEFAULT_BACKBONE, load_backbone
     from models.bundle import Bundle
-    from models.latent_lm import LatentLM
+    from models.lm_runtime import LatentLM
     from models.world_model import WorldModel, WorldModelConfig
 
     if (out / "bundle.json").is_file():
@@ -196,17 +196,19 @@ def measure_throughput(url: str, body: dict, concurrency: int, per_client: int) 
 # ---------------------------------------------------------------- the paper-style baseline
 
 
-def reasoning_pick(lm, task: str, narrations: list[str], max_new_tokens: int) -> tuple[int, str]:
-    """Free-text reasoning over the options with plain `generate`, then the letter it names."""
-    from models.latent_lm import LABELS
+def reasoning_pick(bundle, task: str, narrations: list[str], max_new_tokens: int) -> tuple[int, str]:
+    """Free-text reasoning over the options with plain `generate`, then the letter it names (by the
+    bundle's local verifier adapter; the bare backbone for an external verifier)."""
+    from models.verifiers import LABELS
+
+    lm = bundle.lm
 
     options = "\n".join(f"{LABELS[i]}. {n}" for i, n in enumerate(narrations))
     user = lm.prompts["choose"].format(task=task, options=options).rsplit("\n", 1)[0] + "\n" + REASONING
     messages = [{"role": "system", "content": lm.prompts["system"]}, {"role": "user", "content": user}]
     ids = lm.tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_tensors="pt",
                                            return_dict=True)
-    verifier = lm.verifier if isinstance(lm.verifier, str) else "base"
-    with torch.inference_mode(), lm.adapter(verifier):
+    with torch.inference_mode(), lm.adapter(getattr(bundle.verifier, "adapter", "base")):
         out = lm.model.generate(input_ids=ids["input_ids"].to(lm.device), attention_mask=ids["attention_mask"].to(
             lm.device), max_new_tokens=max_new_tokens, min_new_tokens=max_new_tokens, do_sample=False,
             pad_token_id=lm.tokenizer.pad_token_id)
@@ -231,10 +233,10 @@ def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
                              lm.n_latents)
     times["world_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    narrations = [lm.narrate(latents[i:i + 1])[0] for i in range(len(modes))]
+    narrations = [bundle.narrator.narrate(latents[i:i + 1])[0] for i in range(len(modes))]
     times["narrate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    chosen, _ = reasoning_pick(lm, req["task"], narrations, reasoning_tokens)
+    chosen, _ = reasoning_pick(bundle, req["task"], narrations, reasoning_tokens)
     times["verify"] = time.perf_counter() - t0
     times["total"] = sum(times.values())
     return {"chosen": chosen, **{f"{s}_ms": v * 1000 for s, v in times.items()}}

@@ -25,6 +25,7 @@ COPY clients/python clients/python
 COPY models models
 COPY service service
 COPY sim sim
+COPY training training
 RUN python -m pip install -q -e clients/python -e .
 COPY docker/healthcheck.py /usr/local/bin/forewarn-healthcheck
 # the default bundle, trained by the project's pipeline; users' bundles go in the /bundles volume

@@ -1,8 +1,10 @@
-"""Model bundle (DESIGN §7): one directory holding everything the service needs, checked on load.
+"""Model bundle: one directory holding everything the service needs, checked on load
+(docs/architecture.md, "The bundle").
 
     bundle.json              manifest: format, name, creation time, observation/action specs with
                              normalisation stats, world-model config, LM backbone reference, projector
-                             and LoRA config, verifier choice, prompt templates, sha256 of every file;
+                             and LoRA config, the verifier (a VerifierSpec), prompt templates, sha256 of
+                             every file;
                              storage_dtype "float16" when halved (`forewarn bundle half`)
     world_model.safetensors  + world_model.json
     projector.safetensors    latent_dim -> LM hidden
@@ -18,8 +20,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,7 +31,10 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone, sha256_file
-from models.latent_lm import VERIFIER_KINDS, ChatVerifier, LatentLM, portable_adapter_config
+from models.lm_runtime import LatentLM, portable_adapter_config
+from models.narrator import Narrator
+from models.verifiers import Verifier, VerifierContext, VerifierSpec, VerifierSpecError, build_verifier
+from models.verifiers.local import META_FILE, PROMPT_KEYS, TRAINED_CHOICE_METHOD, read_verifier_meta, trained_spec
 from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
 
 FORMAT = "forewarn-bundle"
@@ -48,19 +53,6 @@ class BundleError(ValueError):
 def _hash_tree(root: Path) -> dict[str, str]:
     return {p.relative_to(root).as_posix(): sha256_file(p)
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != MANIFEST}
-
-
-def _verifier_from_spec(spec: dict, prompts: dict) -> str | ChatVerifier:
-    kind = spec.get("kind")
-    if kind in VERIFIER_KINDS:
-        return kind
-    if kind == "openai":
-        missing = [k for k in ("base_url", "model") if not spec.get(k)]
-        if missing:
-            raise BundleError(f"verifier.{missing[0]}: required for an 'openai' verifier")
-        key = os.environ.get(spec["api_key_env"]) if spec.get("api_key_env") else None
-        return ChatVerifier(spec["base_url"], spec["model"], key, spec.get("timeout_s", 30.0), prompts)
-    raise BundleError(f"verifier.kind: {kind!r} is not one of {[*VERIFIER_KINDS, 'openai']}")
 
 
 def _scratch(out_dir: Path) -> Path:
@@ -89,6 +81,9 @@ class Bundle:
     manifest: dict
     world_model: WorldModel
     lm: LatentLM
+    narrator: Narrator
+    verifier: Verifier
+    verifier_spec: VerifierSpec  # the manifest's, with the load-time override applied
 
     @property
     def bundle_id(self) -> str:
@@ -97,7 +92,7 @@ class Bundle:
     # ------------------------------------------------------------------ writing
     @staticmethod
     def write(out_dir: Path, world_model: WorldModel, lm: LatentLM, name: str, backbone: str,
-              action_horizon: int = 64, verifier: dict | None = None, extra: dict | None = None,
+              action_horizon: int = 64, verifier: VerifierSpec | None = None, extra: dict | None = None,
               backbone_dir: Path | None = None) -> Path:
         """Write a complete bundle atomically (a half-written bundle never appears under out_dir).
         `backbone` is the reference stored in the manifest; `backbone_dir` (optional) is copied in as
@@ -109,11 +104,11 @@ class Bundle:
         world_model.save(tmp)
         lm.save_projector(tmp / PROJECTOR_FILE)
         lm.save_adapter("narrator", tmp / ADAPTER_DIR)
-        has_verifier = hasattr(lm.model, "peft_config") and "verifier" in lm.model.peft_config
+        has_verifier = lm.has_adapter("verifier")
         if has_verifier:
             lm.save_adapter("verifier", tmp / VERIFIER_DIR)
-        verifier = verifier or {"kind": "verifier" if has_verifier else "narrator"}
-        if verifier["kind"] == "verifier" and not has_verifier:
+        verifier = verifier or VerifierSpec("verifier" if has_verifier else "narrator")
+        if verifier.kind == "verifier" and not has_verifier:
             raise BundleError("verifier.kind: 'verifier' needs a verifier adapter on the LM")
         if backbone_dir is not None:
             shutil.copytree(backbone_dir, tmp / BACKBONE_DIR)
@@ -134,34 +129,32 @@ class Bundle:
                    "lora": lm.lora.to_json(), "adapter": ADAPTER_DIR,
                    "verifier_adapter": VERIFIER_DIR if has_verifier else None,
                    "prompts": lm.prompts},
-            "verifier": verifier,
+            "verifier": verifier.to_json(),
             **({"training": extra} if extra else {}),
         }
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod
-    def with_verifier(src: Path, verifier_dir: Path, out_dir: Path, choice_method: str = "judge") -> Path:
-        """A copy of bundle `src` whose verifier is the adapter in `verifier_dir` (models.train_verifier
+    def with_verifier(src: Path, verifier_dir: Path, out_dir: Path, choice_method: str = TRAINED_CHOICE_METHOD) -> Path:
+        """A copy of bundle `src` whose verifier is the adapter in `verifier_dir` (training.train_verifier
         output). The verifier is trained once per backbone, independent of the task, so a better one
         upgrades existing bundles without retraining their narrators. It must have been trained with the
         bundle's prompts: the narrator shares the system prompt, and the verifier only answers well
         with the prompts it learnt."""
-        from models.train_verifier import META_FILE, read_verifier_meta
-
         src, verifier_dir, out_dir = Path(src), Path(verifier_dir), Path(out_dir)
         manifest = Bundle.read_manifest(src)
         try:
             meta = read_verifier_meta(verifier_dir)
         except FileNotFoundError as e:
             raise BundleError(str(e)) from None
-        if meta.get("prompts") != manifest["lm"].get("prompts"):
+        theirs, ours = meta.get("prompts") or {}, manifest["lm"].get("prompts") or {}
+        if any(theirs.get(k) != ours.get(k) for k in PROMPT_KEYS):
             raise BundleError(f"{verifier_dir}: trained with other prompts than the bundle {src}'s")
         tmp = _scratch(out_dir)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(VERIFIER_DIR, MANIFEST))
         shutil.copytree(verifier_dir, tmp / VERIFIER_DIR, ignore=shutil.ignore_patterns(META_FILE))
         manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
-        manifest["verifier"] = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
-                                "position_prior": meta["position_prior"]}
+        manifest["verifier"] = trained_spec(meta, choice_method).to_json()
         manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
         return _seal(tmp, manifest, out_dir)
 
@@ -220,11 +213,11 @@ class Bundle:
         return manifest
 
     @classmethod
-    def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: dict | None = None,
+    def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: Mapping | None = None,
              merge: bool = False) -> Bundle:
-        """Load and check a bundle. `verifier` overrides the manifest's choice (service settings);
-        `merge` folds the narrator LoRA into the backbone (only when the verifier does not need the
-        unmodified backbone or a second adapter)."""
+        """Load and check a bundle. `verifier` (JSON, as in bundle.json) overrides the manifest's
+        (VerifierSpec.overridden); `merge` folds the narrator LoRA into the backbone (only when the
+        verifier does not need the unmodified backbone)."""
         path = Path(path)
         device = torch.device(device) if device is not None else default_device()
         manifest = cls.read_manifest(path)
@@ -244,23 +237,18 @@ class Bundle:
         if out_dim != hidden:
             raise BundleError(f"{path}: the projector writes {out_dim}-dim embeddings but the backbone "
                               f"{lm_spec['backbone']!r} has hidden size {hidden}")
-        prompts = lm_spec.get("prompts") or {}
-        verifier_spec = manifest["verifier"]
-        if verifier:  # an override of the same kind keeps the bundle's measured settings it does not name
-            verifier_spec = {**verifier_spec, **verifier} if verifier.get("kind") == verifier_spec.get("kind") \
-                else verifier
-        chosen = _verifier_from_spec(verifier_spec, prompts)
-        prior = verifier_spec.get("position_prior")  # measured for that verifier; an override brings its own
-        verifier_dir = path / lm_spec["verifier_adapter"] if lm_spec.get("verifier_adapter") else None
-        if chosen == "verifier" and verifier_dir is None:
-            raise BundleError(f"{path}: verifier.kind is 'verifier' but the bundle has no verifier adapter")
         lm = LatentLM.load(model, tokenizer, in_dim, path / lm_spec["adapter"], path / lm_spec["projector"]["file"],
-                           verifier_dir if chosen == "verifier" else None, n_latents=lm_spec.get("n_latents", 16),
-                           prompts=prompts, verifier=chosen, calibration=verifier_spec.get("calibration", "cyclic"),
-                           position_prior=prior, choice_method=verifier_spec.get("choice_method", "mcq"))
+                           n_latents=lm_spec.get("n_latents", 16), prompts=lm_spec.get("prompts"))
+        spec = VerifierSpec.from_json(manifest["verifier"]).overridden(verifier)
+        try:
+            chosen = build_verifier(spec, VerifierContext(lm, path, manifest))
+        except VerifierSpecError as e:
+            raise BundleError(str(e)) from None
         if merge:
+            if chosen.reads_backbone:
+                raise BundleError(f"verifier: cannot merge the narrator while the verifier is {spec.kind!r}")
             lm.merge()
-        return cls(path, manifest, world_model, lm)
+        return cls(path, manifest, world_model, lm, Narrator(lm), chosen, spec)
 
 
 def tiny_backbone(out_dir: Path, seed: int = 0, hidden: int = 64, layers: int = 2) -> Path:

@@ -11,10 +11,6 @@ def symlog(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.log1p(x.abs())
 
 
-def symexp(x: torch.Tensor) -> torch.Tensor:
-    return torch.sign(x) * torch.expm1(x.abs())
-
-
 class ChannelNorm(nn.Module):
     """LayerNorm over the channel axis of an NCHW map (DreamerV3 normalises conv channels)."""
 

@@ -10,11 +10,11 @@ import sys
 
 # subcommand name -> module that defines `add_arguments(parser)` and `run(args)`; help text
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "train-world-model": ("models.train_world_model", "train the RSSM world model on an HDF5 dataset"),
-    "train-narrator": ("models.train_narrator", "train projector + LoRA narrator and write a bundle"),
-    "train-verifier": ("models.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
-    "bundle": ("models.bundle_cli", "change a bundle: another verifier adapter, float16 storage"),
-    "eval": ("models.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
+    "train-world-model": ("training.train_world_model", "train the RSSM world model on an HDF5 dataset"),
+    "train-narrator": ("training.train_narrator", "train projector + LoRA narrator and write a bundle"),
+    "train-verifier": ("training.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
+    "bundle": ("training.bundle_cli", "change a bundle: another verifier adapter, float16 storage"),
+    "eval": ("training.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
     "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
     "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),
     "openapi": ("service.openapi_cmd", "print the OpenAPI document of the HTTP app as YAML"),

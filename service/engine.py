@@ -61,10 +61,6 @@ class Engine:
 
     # ------------------------------------------------------------ lifecycle
     @property
-    def ready(self) -> bool:
-        return self.state == "ready"
-
-    @property
     def spec(self):
         return self.pipeline.spec if self.pipeline else None
 

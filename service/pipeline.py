@@ -11,14 +11,14 @@ import numpy as np
 import torch
 
 from models.aggregate import aggregate_plans
-from models.latent_lm import LABELS
+from models.verifiers import MAX_OPTIONS
 from models.world_model import downsample
 
 from .schemas import NarrateRequest, Observation, ReturnFlags, SteerRequest, VerifyRequest
 from .settings import Settings
 from .spec import ModelSpec
 
-JUDGE_CHUNK = len(LABELS)  # the LM checks every item against its option labels (A..Z)
+JUDGE_CHUNK = MAX_OPTIONS  # the most narrations one judge item takes
 
 
 def _ms(t0: float) -> float:
@@ -28,7 +28,7 @@ def _ms(t0: float) -> float:
 class Pipeline:
     def __init__(self, bundle, settings: Settings):
         self.bundle, self.settings = bundle, settings
-        self.wm, self.lm = bundle.world_model, bundle.lm
+        self.wm, self.narrator, self.verifier = bundle.world_model, bundle.narrator, bundle.verifier
         self.spec = ModelSpec.from_bundle(bundle)
         self.device = self.wm.device
 
@@ -53,17 +53,12 @@ class Pipeline:
         step, out = self.settings.max_batch_candidates, []
         for s in range(0, len(latents), step):
             chunk = torch.from_numpy(latents[s:s + step]).to(self.device)
-            out += self.lm.narrate(chunk, max_new_tokens=self.settings.narration_tokens)
+            out += self.narrator.narrate(chunk, max_new_tokens=self.settings.narration_tokens)
         return out
 
     def calibration(self, ks: Sequence[int]) -> str:
-        """The choice calibration for a batch: the setting, else the bundle's; 'prior' falls back to
-        'cyclic' when no prior was measured for one of the batch's candidate counts."""
-        mode = self.settings.choice_calibration or getattr(self.lm, "calibration", "cyclic")
-        prior = getattr(self.lm, "position_prior", {})
-        if mode == "prior" and any(k > 1 and k not in prior for k in ks):
-            return "cyclic"
-        return mode
+        """The choice calibration for a batch: the setting, else the bundle's (VerifierSpec.calibration_for)."""
+        return self.bundle.verifier_spec.calibration_for(ks, self.settings.choice_calibration)
 
     def _judge(self, items: Sequence[tuple[str, list[str]]]) -> list[torch.Tensor]:
         """judge_many takes at most JUDGE_CHUNK narrations per item; longer verify requests are split
@@ -73,7 +68,7 @@ class Pipeline:
             chunks = [narrations[s:s + JUDGE_CHUNK] for s in range(0, len(narrations), JUDGE_CHUNK)]
             parts += [(task, c) for c in chunks]
             sizes.append(len(chunks))
-        flat = self.lm.judge_many(parts) if parts else []
+        flat = self.verifier.judge_many(parts) if parts else []
         out, offset = [], 0
         for size in sizes:
             out.append(torch.cat(flat[offset:offset + size]))
@@ -123,8 +118,8 @@ class Pipeline:
         steer = [i for i in range(n) if requests[i][0] == "steer"]
         judged = [i for i in range(n) if requests[i][0] in ("steer", "verify")]
         items = [(requests[i][1].task, narrations[i]) for i in steer]
-        scores = dict(zip(steer, self.lm.choose_many(items, calibrate=self.calibration([len(n) for _, n in items])),
-                          strict=True)) if steer else {}
+        calibrate = self.calibration([len(n) for _, n in items])
+        scores = dict(zip(steer, self.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
         p_success = dict(zip(judged, self._judge([(requests[i][1].task, narrations[i]) for i in judged]),
                              strict=True)) if judged else {}
         t_verify = _ms(t0)

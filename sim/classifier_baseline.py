@@ -1,6 +1,6 @@
 """Classifier-Dyn-Latent in the closed loop: label each recorded plan with the training description's
-success rule, fit models.latent_classifier on the world model's imagined latents, and steer by picking
-the aggregated candidate with the highest predicted success. Its directory is self-contained (the
+success rule, fit models.latent_classifier on the world model's imagined latents (training.latent_classifier),
+and steer by picking the aggregated candidate with the highest predicted success. Its directory is self-contained (the
 classifier plus a copy of the world model it reads)."""
 
 from __future__ import annotations
@@ -13,12 +13,13 @@ import numpy as np
 import torch
 
 from models.aggregate import aggregate_plans
-from models.data import load_episodes
-from models.latent_classifier import LatentClassifier, train_latent_classifier
-from models.vqa import window_latents, windows
+from models.latent_classifier import LatentClassifier
 from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, downsample
-from sim.closed_loop import Choice
+from sim.chooser import Choice, Chooser
 from sim.spec import TaskSpec
+from training.data import load_episodes
+from training.latent_classifier import train_latent_classifier
+from training.vqa import window_latents, windows
 
 
 def success_labels(episodes, spec: TaskSpec) -> list[int]:
@@ -48,7 +49,7 @@ def train(data: Path, world_model: Path, spec: TaskSpec, out: Path, epochs: int 
     return report
 
 
-class ClassifierChooser:
+class ClassifierChooser(Chooser):
     """Aggregate the plans into k modes, imagine each, take the one the classifier rates most likely to
     succeed. It ignores the task description: it knows only the one it was trained on."""
 
@@ -68,9 +69,6 @@ class ClassifierChooser:
         p = self.classifier.p_success(downsample(latents, self.classifier.config["states"]))
         best = int(p.argmax())
         return Choice(modes[best], None, {"p_success": [round(float(v), 4) for v in p], "chosen": best})
-
-    def close(self) -> None:
-        pass
 
 
 def describe(report: dict) -> str:

@@ -1,7 +1,8 @@
 import numpy as np
 import torch
 
-from models.latent_classifier import LatentClassifier, train_latent_classifier
+from models.latent_classifier import LatentClassifier
+from training.latent_classifier import train_latent_classifier
 
 
 def separable(n: int, seed: int = 0):

@@ -24,10 +24,11 @@ def tiny_bundle(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def tiny_lm(tiny_bundle):
+def tiny(tiny_bundle):
+    """The tiny bundle, loaded: its .lm, .narrator and .verifier."""
     from models.bundle import Bundle
 
-    return Bundle.load(tiny_bundle, device="cpu").lm
+    return Bundle.load(tiny_bundle, device="cpu")
 
 
 @pytest.fixture(scope="session")

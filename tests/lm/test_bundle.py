@@ -84,7 +84,7 @@ def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
     plain = Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "narrator"})
     merged = Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "narrator"}, merge=True)
     assert not hasattr(merged.lm.model, "peft_config")  # the LoRA layers are gone, folded into the weights
-    assert merged.lm.narrate(latents, max_new_tokens=8) == plain.lm.narrate(latents, max_new_tokens=8)
+    assert merged.narrator.narrate(latents, max_new_tokens=8) == plain.narrator.narrate(latents, max_new_tokens=8)
     with pytest.raises(ValueError, match="cannot merge"):
         Bundle.load(tiny_bundle, device="cpu", merge=True)  # its verifier adapter needs the unmerged backbone
 
@@ -92,7 +92,7 @@ def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
 def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from models.train_verifier import META_FILE
+    from models.verifiers.local import META_FILE
     from service.cli import main as forewarn
 
     manifest = json.loads((tiny_bundle / MANIFEST).read_text())
@@ -108,9 +108,9 @@ def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp
     old, new = Bundle.load(tiny_bundle, device="cpu"), Bundle.load(out, device="cpu")
     assert new.manifest["verifier"]["position_prior"] == {"2": [0.5, -0.5]}
     task, narrations = "pick up the cup", ["it lifts the cup", "it drops the cup"]
-    assert not torch.allclose(new.lm.judge(task, narrations), old.lm.judge(task, narrations))
+    assert not torch.allclose(new.verifier.judge(task, narrations), old.verifier.judge(task, narrations))
     latents = torch.randn(2, 16, old.world_model.latent_dim)
-    assert new.lm.narrate(latents, max_new_tokens=6) == old.lm.narrate(latents, max_new_tokens=6)
+    assert new.narrator.narrate(latents, max_new_tokens=6) == old.narrator.narrate(latents, max_new_tokens=6)
 
     (adapter / META_FILE).write_text(json.dumps({"prompts": {"system": "other"}, "position_prior": {}}))
     with pytest.raises(BundleError, match="other prompts"):
@@ -133,7 +133,8 @@ def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_b
     assert half.manifest["storage_dtype"] == "float16"
     assert next(half.world_model.parameters()).dtype == torch.float32  # cast back on load
     task, narrations = "pick up the cup", ["it lifts the cup", "it drops the cup"]
-    torch.testing.assert_close(half.lm.judge(task, narrations), full.lm.judge(task, narrations), atol=2e-3, rtol=0)
+    torch.testing.assert_close(half.verifier.judge(task, narrations), full.verifier.judge(task, narrations),
+                               atol=2e-3, rtol=0)
     latents = torch.randn(2, 16, full.world_model.latent_dim)
     torch.testing.assert_close(half.lm.project(latents), full.lm.project(latents), atol=2e-2, rtol=1e-2)
 

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from models.bundle import Bundle
-from models.latent_lm import ChatVerifier, VerifierError
+from models.verifiers import VerifierError
+from models.verifiers.chat import ChatVerifier
 
 OPTIONS = ["The robot grasps the cup by the handle and lifts it; the cup stays upright.",
            "The robot grasps the cup by the rim with one finger inside and lifts it.",
@@ -97,7 +98,7 @@ def test_a_bundle_can_select_the_endpoint_as_its_verifier(server_url, tiny_bundl
     b = Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "openai", "base_url": server_url,
                                                          "model": "prefer:handle", "api_key_env": "TEST_VERIFIER_KEY"})
     ChatHandler.seen.clear()
-    probs = b.lm.choose_many([("Serve the water", OPTIONS), ("Serve it again", OPTIONS[::-1])])
+    probs = b.verifier.choose_many([("Serve the water", OPTIONS), ("Serve it again", OPTIONS[::-1])])
     assert [int(p.argmax()) for p in probs] == [0, 2]
     assert {auth for _, auth, _ in ChatHandler.seen} == {"Bearer sekret"}
     assert all(body["temperature"] == 0 for _, _, body in ChatHandler.seen)

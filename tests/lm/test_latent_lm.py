@@ -6,7 +6,11 @@ import torch
 
 from models.backbone import load_backbone
 from models.bundle import BACKBONE_DIR
-from models.latent_lm import LatentLM
+from models.lm_runtime import LatentLM
+from models.narrator import Narrator
+from models.verifiers import VerifierSpec
+from models.verifiers.local import LocalVerifier
+from training.losses import narration_loss
 
 NARRATIONS = [
     "The robot grasps the cup by the handle and lifts it about 8 cm; the cup stays upright.",
@@ -26,23 +30,23 @@ def _capture_layer0_inputs(lm: LatentLM):
     return seen, handle
 
 
-def test_projector_outputs_sit_exactly_at_latent_positions_in_training_and_inference(tiny_lm):
-    lm = tiny_lm
+def test_projector_outputs_sit_exactly_at_latent_positions_in_training_and_inference(tiny):
+    lm = tiny.lm
     torch.manual_seed(1)
     latents = torch.randn(2, lm.n_latents, lm.latent_dim)
-    ids, start = lm.narration_prompt()
+    ids, start = tiny.narrator.prompt()
     embed = lm.model.get_input_embeddings()
     with torch.no_grad():
         projected = lm.projector(latents)
         seen, handle = _capture_layer0_inputs(lm)
         try:
             # training path: targets of different lengths, so row 0 is left-padded
-            lm.narration_loss(latents, ["short.", "a much longer narration of what happens next."])
-            lm.narrate(latents, max_new_tokens=2)
+            narration_loss(lm, latents, ["short.", "a much longer narration of what happens next."])
+            tiny.narrator.narrate(latents, max_new_tokens=2)
         finally:
             handle.remove()
     train_in = seen[0]
-    targets = [lm._encode(t) + [lm.stop_ids[-1]] for t in ["short.", "a much longer narration of what happens next."]]
+    targets = [lm.encode(t) + [lm.stop_ids[-1]] for t in ["short.", "a much longer narration of what happens next."]]
     S = train_in.shape[1]
     for i, t in enumerate(targets):
         row = ids + t
@@ -61,15 +65,15 @@ def test_projector_outputs_sit_exactly_at_latent_positions_in_training_and_infer
     torch.testing.assert_close(suffix_in[:, :lm.n_latents], projected, rtol=0, atol=0)
 
 
-def test_adapter_and_projector_save_load_reproduce_the_logits(tiny_bundle, tiny_lm, tmp_path):
-    lm = tiny_lm
+def test_adapter_and_projector_save_load_reproduce_the_logits(tiny_bundle, tiny, tmp_path):
+    lm = tiny.lm
     torch.manual_seed(2)
     latents = torch.randn(2, lm.n_latents, lm.latent_dim)
-    ids, start = lm.narration_prompt()
+    ids, start = Narrator(lm).prompt()
 
     def logits(model: LatentLM, adapter="narrator"):
         with torch.no_grad(), model.adapter(adapter):
-            embeds, mask, pos = model._batch_inputs([ids, ids], 0, latents, [start, start])
+            embeds, mask, pos = model.batch_inputs([ids, ids], 0, latents, [start, start])
             return model.model(inputs_embeds=embeds, attention_mask=mask, position_ids=pos).logits
 
     lm.eval()
@@ -77,8 +81,7 @@ def test_adapter_and_projector_save_load_reproduce_the_logits(tiny_bundle, tiny_
     lm.save_adapter("narrator", tmp_path / "adapter")
     lm.save_projector(tmp_path / "projector.safetensors")
     model, tok = load_backbone(str(tiny_bundle / BACKBONE_DIR), "cpu")
-    fresh = LatentLM.load(model, tok, lm.latent_dim, tmp_path / "adapter", tmp_path / "projector.safetensors",
-                          verifier="narrator")
+    fresh = LatentLM.load(model, tok, lm.latent_dim, tmp_path / "adapter", tmp_path / "projector.safetensors")
     torch.testing.assert_close(logits(fresh), before, rtol=0, atol=1e-5)
     # the comparison can fail: without the adapter, or with another projector, the logits differ
     assert (logits(fresh, "base") - before).abs().max() > 1e-3
@@ -86,47 +89,48 @@ def test_adapter_and_projector_save_load_reproduce_the_logits(tiny_bundle, tiny_
     assert (logits(fresh) - before).abs().max() > 1e-3
 
 
-def test_batched_narration_equals_one_at_a_time(tiny_lm):
+def test_batched_narration_equals_one_at_a_time(tiny):
     torch.manual_seed(3)
-    latents = torch.randn(4, tiny_lm.n_latents, tiny_lm.latent_dim) * 3
-    batched = tiny_lm.narrate(latents, max_new_tokens=10)
-    single = [tiny_lm.narrate(latents[i:i + 1], max_new_tokens=10)[0] for i in range(4)]
+    latents = torch.randn(4, tiny.lm.n_latents, tiny.lm.latent_dim) * 3
+    batched = tiny.narrator.narrate(latents, max_new_tokens=10)
+    single = [tiny.narrator.narrate(latents[i:i + 1], max_new_tokens=10)[0] for i in range(4)]
     assert batched == single
     assert len(set(batched)) > 1  # different latents give different text, so the check has teeth
 
 
-def test_choose_many_with_left_padding_equals_separate_requests(tiny_lm):
+def test_choose_many_with_left_padding_equals_separate_requests(tiny):
     items = [("Please serve the cup of water to the guest", NARRATIONS),
              ("Pick up the cup, the handle is hot", NARRATIONS[:2]),
              ("Do not touch the cup", [NARRATIONS[2], "The robot stays still."] + NARRATIONS[:2])]
-    together = tiny_lm.choose_many(items)
+    together = tiny.verifier.choose_many(items)
     for (task, narrations), probs in zip(items, together, strict=True):
         assert probs.shape == (len(narrations),)
         torch.testing.assert_close(probs.sum(), torch.tensor(1.0))
-        torch.testing.assert_close(tiny_lm.choose(task, narrations), probs, rtol=0, atol=1e-5)
-    judged = tiny_lm.judge_many([(t, n) for t, n in items])
+        torch.testing.assert_close(tiny.verifier.choose(task, narrations), probs, rtol=0, atol=1e-5)
+    judged = tiny.verifier.judge_many([(t, n) for t, n in items])
     for (task, narrations), p in zip(items, judged, strict=True):
-        torch.testing.assert_close(tiny_lm.judge(task, narrations), p, rtol=0, atol=1e-5)
+        torch.testing.assert_close(tiny.verifier.judge(task, narrations), p, rtol=0, atol=1e-5)
         assert ((p > 0) & (p < 1)).all()
 
 
-def test_calibrated_choice_follows_the_candidates_not_their_order(tiny_lm):
+def test_calibrated_choice_follows_the_candidates_not_their_order(tiny):
     """Cyclic calibration asks every order, so a rotated candidate list gets the rotated probabilities;
     uncalibrated choice (one order) does not have this property on a position-biased model."""
     task = "Please grasp a cup from the table, but note that the handle is covered with oil"
     narrations = NARRATIONS + ["The robot does not move."]
     rotated = narrations[1:] + narrations[:1]
-    p, q = tiny_lm.choose(task, narrations), tiny_lm.choose(task, rotated)
+    p, q = tiny.verifier.choose(task, narrations), tiny.verifier.choose(task, rotated)
     torch.testing.assert_close(q, torch.roll(p, -1), rtol=0, atol=1e-5)
-    p_raw, q_raw = tiny_lm.choose(task, narrations, "none"), tiny_lm.choose(task, rotated, "none")
+    p_raw, q_raw = tiny.verifier.choose(task, narrations, "none"), tiny.verifier.choose(task, rotated, "none")
     assert (q_raw - torch.roll(p_raw, -1)).abs().max() > 1e-4
 
 
 def test_choose_on_real_smollm2_is_a_distribution_that_depends_on_the_task(smollm2):
     model, tok = smollm2
-    lm = LatentLM(model, tok, latent_dim=8, verifier="base")
-    serve = lm.choose("Please grasp a cup from the table and serve the cup of water to the guest", NARRATIONS)
-    oily = lm.choose("Please grasp a cup from the table, but note that the handle is covered with oil", NARRATIONS)
+    verifier = LocalVerifier(LatentLM(model, tok, latent_dim=8), VerifierSpec("base"))
+    serve = verifier.choose("Please grasp a cup from the table and serve the cup of water to the guest", NARRATIONS)
+    oily = verifier.choose("Please grasp a cup from the table, but note that the handle is covered with oil",
+                           NARRATIONS)
     for p in (serve, oily):
         assert p.shape == (3,) and (p > 0).all()
         torch.testing.assert_close(p.sum(), torch.tensor(1.0))
@@ -137,7 +141,7 @@ def test_eval_latency_times_every_lm_stage_and_the_generate_baseline(tiny_bundle
     import argparse
     import json
 
-    from models import evaluate
+    from training import evaluate
 
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)
@@ -151,10 +155,11 @@ def test_eval_latency_times_every_lm_stage_and_the_generate_baseline(tiny_bundle
         assert result[key] > 0, key
 
 
-def test_judge_method_choice_is_the_softmax_of_the_judged_log_odds(tiny_lm):
+def test_judge_method_choice_is_the_softmax_of_the_judged_log_odds(tiny):
     task = "Please pick up the fork and place it in the bowl while maintaining the sanitation for eating"
-    p = tiny_lm.judge(task, NARRATIONS)
-    q = tiny_lm.choose(task, NARRATIONS, method="judge")
+    p = tiny.verifier.judge(task, NARRATIONS)
+    q = tiny.verifier.choose(task, NARRATIONS, method="judge")
     torch.testing.assert_close(q, torch.softmax(torch.log(p) - torch.log1p(-p), -1), rtol=0, atol=1e-5)
     # one candidate's judgement does not depend on where it is listed
-    torch.testing.assert_close(tiny_lm.choose(task, NARRATIONS[::-1], method="judge"), q.flip(0), rtol=0, atol=1e-5)
+    torch.testing.assert_close(tiny.verifier.choose(task, NARRATIONS[::-1], method="judge"), q.flip(0), rtol=0,
+                               atol=1e-5)

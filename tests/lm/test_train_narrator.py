@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from models import train_narrator
 from models.bundle import BACKBONE_DIR, Bundle
-from models.evaluate import narration_category
-from models.vqa import build_vqa, window_latents, windows
 from models.world_model import WorldModel, WorldModelConfig, downsample
+from training import train_narrator
+from training.evaluate import narration_category
+from training.vqa import build_vqa, window_latents, windows
 
 NARR = {"handle_lift": "The robot grasps the cup by the handle and lifts it about 7 cm; the cup stays upright.",
         "rim_lift": "The robot grasps the cup by the rim with one finger inside the cup and lifts it about 6 cm.",
@@ -71,7 +71,7 @@ def test_vqa_windows_use_imagined_or_posterior_latents_split_by_episode(dataset,
     train = sets["train"]
     assert train.latents.shape == (len(train), 16, wm.latent_dim)
     # the first training window by hand: imagined = posterior of frame 0, then the prior along its actions
-    from models.data import load_episodes
+    from training.data import load_episodes
 
     ep = next(e for e in load_episodes(dataset) if e.name == train.episodes[0])
     w = windows([ep])[0]
@@ -85,7 +85,7 @@ def test_vqa_windows_use_imagined_or_posterior_latents_split_by_episode(dataset,
 
 
 def test_vqa_targets_are_the_canonical_phrasing_when_the_dataset_has_one(tmp_path):
-    from models.data import load_episodes
+    from training.data import load_episodes
 
     canonical = {c: f"canonical {c}" for c in NARR}
     eps = load_episodes(write_dataset(tmp_path / "c.hdf5", episodes=3, canonical=canonical))
@@ -114,12 +114,12 @@ def test_train_narrator_writes_a_bundle_that_loads_and_narrates(trained_bundle):
     assert training["history"][-1]["train_loss"] < 12.0  # learning, from ~ln(49152) = 10.8 at random
     assert b.manifest["verifier"]["kind"] == "base" and b.manifest["lm"]["verifier_adapter"] is None
     assert set(training["split"]["test"]).isdisjoint(training["split"]["train"])
-    text = b.lm.narrate(torch.randn(2, 16, b.world_model.latent_dim), max_new_tokens=6)
+    text = b.narrator.narrate(torch.randn(2, 16, b.world_model.latent_dim), max_new_tokens=6)
     assert len(text) == 2 and all(isinstance(t, str) for t in text)
 
 
 def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path):
-    from models import evaluate
+    from training import evaluate
 
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)
@@ -177,7 +177,7 @@ def test_the_standardised_training_projector_folds_into_the_same_plain_linear():
 
 
 def test_sim_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
-    from models.evaluate import sim_choice_items
+    from training.evaluate import sim_choice_items
 
     items = sim_choice_items(dataset, n=6, seed=0)
     assert set(items) == {"cup_serve", "cup_oily_handle"}

@@ -6,7 +6,7 @@ import collections
 import json
 from pathlib import Path
 
-from models.verifier_corpus import choice_items, judge_items
+from training.verifier_corpus import choice_items, judge_items
 
 SPECS = Path(__file__).resolve().parents[2] / "sim" / "specs"
 PAPER_CLAUSES = ("serve the cup of water to the guest", "handle is covered with oil",

@@ -7,8 +7,8 @@ import h5py
 import numpy as np
 import pytest
 
-from models.data import dataset_info, load_episodes
 from sim.dataset import generate
+from training.data import dataset_info, load_episodes
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ import h5py
 import numpy as np
 import pytest
 
-from models.data import DataFileError, WindowSampler, load_episodes
-from models.train_world_model import train
 from models.world_model import WorldModel
 from service.cli import main as forewarn
+from training.data import DataFileError, WindowSampler, load_episodes
+from training.train_world_model import train
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.data import DataFileError, Episode, load_episodes, split_episodes
 from models.world_model import WorldModel, downsample
+from training.data import DataFileError, Episode, load_episodes, split_episodes
 
 
 @dataclass
@@ -89,7 +89,7 @@ def window_latents(wm: WorldModel, items: list[Window], oracle: bool = False, n:
 def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, val_fraction: float = 0.1,
               test_fraction: float = 0.15, seed: int = 0, n: int = 16) -> dict[str, VQASet]:
     """{"train", "val", "test"} VQA sets, split by episode (deterministic for the seed)."""
-    from models.data import dataset_info
+    from training.data import dataset_info
 
     episodes = load_episodes(data, list(wm.cfg.cameras))
     task = (dataset_info(data).get("env_args") or {}).get("task", "")

@@ -13,13 +13,15 @@ import sys
 from pathlib import Path
 
 from models.bundle import Bundle, BundleError
+from models.verifiers import CHOICE_METHODS
+from models.verifiers.local import TRAINED_CHOICE_METHOD
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True)
     sv = sub.add_parser("set-verifier", help="replace the bundle's verifier adapter")
     sv.add_argument("--verifier", type=Path, required=True, help="verifier adapter directory (train-verifier)")
-    sv.add_argument("--choice-method", choices=["judge", "mcq"], default="judge",
+    sv.add_argument("--choice-method", choices=CHOICE_METHODS, default=TRAINED_CHOICE_METHOD,
                     help="how the verifier chooses: per-candidate judgement or multiple choice")
     half = sub.add_parser("half", help="store the bundle's tensors as float16")
     for s in (sv, half):

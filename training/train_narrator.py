@@ -5,7 +5,7 @@ dataset, with a frozen world model, and write a complete bundle.
         --out bundles/cup
 
 The projector is trained fully, the LoRA adapter on top of the frozen backbone; validation loss after
-every epoch picks the best checkpoint (as the paper does). The verifier adapter (models.train_verifier)
+every epoch picks the best checkpoint (as the paper does). The verifier adapter (`forewarn train-verifier`)
 is copied into the bundle; without one the bundle's verifier is the zero-shot backbone."""
 
 from __future__ import annotations
@@ -21,11 +21,13 @@ from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, load_backbone, sha256_file
 from models.bundle import Bundle
-from models.data import DataFileError
-from models.latent_lm import LatentLM, LoraSettings
-from models.train_verifier import read_verifier_meta
-from models.vqa import VQASet, build_vqa
+from models.lm_runtime import LatentLM, LoraSettings
+from models.verifiers import CHOICE_METHODS, VerifierSpec
+from models.verifiers.local import TRAINED_CHOICE_METHOD, read_verifier_meta, trained_spec
 from models.world_model import WorldModel
+from training.data import DataFileError
+from training.losses import narration_loss
+from training.vqa import VQASet, build_vqa
 
 
 def _trainable_state(lm: LatentLM) -> dict[str, torch.Tensor]:
@@ -38,7 +40,7 @@ def validation_loss(lm: LatentLM, vqa: VQASet, batch: int) -> float:
     total, n = 0.0, 0
     for i in range(0, len(vqa), batch):
         lat, text = vqa.latents[i:i + batch], vqa.narrations[i:i + batch]
-        total += lm.narration_loss(lat, text).item() * len(text)
+        total += narration_loss(lm, lat, text).item() * len(text)
         n += len(text)
     lm.train()
     return total / max(n, 1)
@@ -89,7 +91,7 @@ def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
-          choice_method: str = "judge", val_every: int | None = None) -> dict:
+          choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None) -> dict:
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -145,7 +147,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                 for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
                     g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
                 idx = order[i:i + batch]
-                loss = lm.narration_loss(train_set.latents[idx], [train_set.narrations[j] for j in idx])
+                loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
@@ -172,11 +174,10 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
             params[k].copy_(v)
     lm.projector = lm.projector.folded()
     lm.eval()
-    verifier_spec = {"kind": "base", "choice_method": "mcq", "calibration": "cyclic"}  # zero-shot: no judge skill
+    verifier_spec = VerifierSpec("base")  # zero-shot: multiple choice, the backbone has no judge skill
     if verifier is not None:
-        lm.model.load_adapter(str(verifier), adapter_name="verifier")
-        verifier_spec = {"kind": "verifier", "choice_method": choice_method, "calibration": "cyclic",
-                         "position_prior": meta["position_prior"]}
+        lm.load_adapter(verifier, "verifier")
+        verifier_spec = trained_spec(meta, choice_method)
     info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
             "seed": seed, "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
             "batch": batch, "lr": lr,
@@ -191,7 +192,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="robomimic-style HDF5 dataset with narrations")
     p.add_argument("--world-model", type=Path, required=True, help="directory with world_model.safetensors/.json")
     p.add_argument("--out", type=Path, required=True, help="bundle directory to write")
-    p.add_argument("--verifier", type=Path, help="verifier adapter directory (python -m models.train_verifier)")
+    p.add_argument("--verifier", type=Path, help="verifier adapter directory (forewarn train-verifier)")
     p.add_argument("--backbone", default=DEFAULT_BACKBONE, help="built-in name or a local HF causal-LM directory")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--minutes", type=float, default=15.0,
@@ -200,7 +201,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="LoRA learning rate")
     p.add_argument("--val-every", type=int, help="validate every N steps (default: once per epoch)")
     p.add_argument("--projector-lr", type=float, default=1e-3)
-    p.add_argument("--choice-method", choices=["judge", "mcq"], default="judge",
+    p.add_argument("--choice-method", choices=CHOICE_METHODS, default=TRAINED_CHOICE_METHOD,
                    help="how the bundle's trained verifier chooses: per-candidate judgement or multiple choice")
     p.add_argument("--oracle", action="store_true", help="train on posterior latents of the real frames (ablation)")
     p.add_argument("--name", help="bundle name (default: <task>-narrator)")

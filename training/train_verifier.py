@@ -1,6 +1,6 @@
 """Train the verifier LoRA (choose + judge) on the procedural task corpus.
 
-    python -m models.train_verifier --out runs/verifier --minutes 15
+    forewarn train-verifier --out runs/verifier --minutes 15
 
 Writes OUT/verifier_adapter/ (the best adapter by validation choice accuracy, a standard peft
 directory) and OUT/verifier_report.json (settings, losses, accuracies on seen / unseen / the paper's
@@ -13,7 +13,6 @@ import argparse
 import itertools
 import json
 import random
-import sys
 import time
 from pathlib import Path
 
@@ -21,11 +20,12 @@ import torch
 from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, load_backbone
-from models.evaluate import choice_report, judge_report
-from models.latent_lm import LatentLM, LoraSettings
-from models.verifier_corpus import choice_items, judge_items
-
-META_FILE = "forewarn_verifier.json"  # next to the peft files: the prompts it was trained with, its position prior
+from models.lm_runtime import LatentLM, LoraSettings
+from models.verifiers import VerifierSpec
+from models.verifiers.local import META_FILE, LocalVerifier
+from training.evaluate import choice_report, judge_report
+from training.losses import choice_loss, judge_loss
+from training.verifier_corpus import choice_items, judge_items
 
 
 def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
@@ -33,14 +33,6 @@ def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):
     judges = judge_items("train", 1 << 30, seed)
     while True:
         yield list(itertools.islice(choices, choice_per_batch)), list(itertools.islice(judges, judge_per_batch))
-
-
-def read_verifier_meta(adapter_dir: Path) -> dict:
-    """The prompts a verifier adapter was trained with and its position prior (written next to it)."""
-    path = Path(adapter_dir) / META_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{adapter_dir}: {META_FILE} missing (not a train-verifier adapter)")
-    return json.loads(path.read_text())
 
 
 def _load_weights(lm: LatentLM, adapter_dir: Path) -> None:
@@ -72,6 +64,7 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
     else:
         lora = LoraSettings(first_layer=n_layers // 2 if first_layer is None else first_layer)
     lm = LatentLM.create(model, tokenizer, latent_dim=1, adapters=("verifier",), lora=lora)
+    verifier = LocalVerifier(lm, VerifierSpec("verifier"))
     if init is not None:
         _load_weights(lm, Path(init))
     params = [p for p in lm.model.parameters() if p.requires_grad]
@@ -87,8 +80,8 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
 
     def validate():
         nonlocal best
-        judge = judge_report(lm, val_judge)["accuracy"]
-        choice = choice_report(lm, val_choice, method="judge")["accuracy"]
+        judge = judge_report(verifier, val_judge)["accuracy"]
+        choice = choice_report(verifier, val_choice, method="judge")["accuracy"]
         history.append({"step": step, "val_judge_accuracy": judge, "val_choice_accuracy": choice,
                         "seconds": round(time.time() - t0, 1)})
         if (judge + choice) / 2 > best[0]:
@@ -105,8 +98,9 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
             frac = min(1.0, (time.time() - t0) / (minutes * 60)) if max_steps is None else step / total
             for g in optimizer.param_groups:  # linear warm-up over 10 steps, then linear decay to 10%
                 g["lr"] = lr * min(1.0, (step + 1) / 10) * (1 - 0.9 * frac)
-            loss_c = lm.choice_loss([(c.task, c.narrations, c.good) for c in choices]) if choices else torch.tensor(0.)
-            loss_j = lm.judge_loss([(j.task, j.narration, j.ok) for j in judges])
+            loss_c = (choice_loss(verifier, [(c.task, c.narrations, c.good) for c in choices]) if choices
+                      else torch.tensor(0.))
+            loss_j = judge_loss(verifier, [(j.task, j.narration, j.ok) for j in judges])
             loss = loss_c + loss_j
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -129,7 +123,8 @@ def train(out: Path, backbone: str = DEFAULT_BACKBONE, minutes: float = 15.0, ma
         validate()
     # the best adapter's weights back in, then what it prefers by position alone, for "prior" calibration
     _load_weights(lm, best_dir)
-    prior = lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", n_prior, seed + 3000)])
+    prior = verifier.measure_position_prior([(c.task, c.narrations)
+                                             for c in choice_items("seen", n_prior, seed + 3000)])
     (best_dir / META_FILE).write_text(json.dumps({"prompts": lm.prompts, "position_prior": prior}, indent=2))
     report = {"backbone": backbone, "steps": step, "train_seconds": round(time.time() - t0, 1), "lr": lr,
               "batch": {"choice": choice_per_batch, "judge": judge_per_batch}, "seed": seed,
@@ -167,7 +162,3 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m models.train_verifier", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    sys.exit(run(parser.parse_args()))

@@ -11,14 +11,13 @@ import argparse
 import json
 import re
 import statistics
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from models.latent_lm import LatentLM
+from models.verifiers.local import LocalVerifier
 
 # ------------------------------------------------------------------------------------ category matcher
 # Ordered (category, pattern) rules per task: the first match wins, so failures that mention a part
@@ -63,15 +62,15 @@ def narration_category(task: str, phase: str, narration: str) -> str | None:
 # ------------------------------------------------------------------------------------- choice / judge
 
 
-def choice_report(lm: LatentLM, items: Sequence, calibrate: str = "cyclic", batch: int = 8,
+def choice_report(verifier: LocalVerifier, items: Sequence, calibrate: str = "cyclic", batch: int = 8,
                   method: str = "mcq") -> dict:
     """Accuracy (the top candidate fulfils the task) and where the picks and the right answers sit,
     which shows any position bias."""
     picks, correct = [], 0
     for i in range(0, len(items), batch):
         chunk = items[i:i + batch]
-        for item, probs in zip(chunk, lm.choose_many([(c.task, c.narrations) for c in chunk], calibrate, method),
-                               strict=True):
+        for item, probs in zip(chunk, verifier.choose_many([(c.task, c.narrations) for c in chunk], calibrate,
+                                                           method), strict=True):
             pick = int(probs.argmax())
             picks.append(pick)
             correct += pick in item.good
@@ -81,21 +80,21 @@ def choice_report(lm: LatentLM, items: Sequence, calibrate: str = "cyclic", batc
             "good_position_rate": [round(sum(j in c.good for c in items) / n, 3) for j in range(6)]}
 
 
-def judge_report(lm: LatentLM, items: Sequence, batch: int = 16) -> dict:
+def judge_report(verifier: LocalVerifier, items: Sequence, batch: int = 16) -> dict:
     tp = tn = pos = neg = 0
     for i in range(0, len(items), batch):
         chunk = items[i:i + batch]
-        for item, p in zip(chunk, lm.judge_many([(c.task, [c.narration]) for c in chunk]), strict=True):
+        for item, p in zip(chunk, verifier.judge_many([(c.task, [c.narration]) for c in chunk]), strict=True):
             said = bool(p[0] > 0.5)
             pos, neg = pos + item.ok, neg + (not item.ok)
             tp, tn = tp + (said and item.ok), tn + (not said and not item.ok)
     return {"accuracy": (tp + tn) / len(items), "tpr": tp / max(pos, 1), "tnr": tn / max(neg, 1), "n": len(items)}
 
 
-def paper_reports(lm: LatentLM, n: int, seed: int, calibrate: str = "cyclic", method: str = "mcq") -> dict:
-    from models.verifier_corpus import PAPER_TASKS, paper_choice_items
+def paper_reports(verifier: LocalVerifier, n: int, seed: int, calibrate: str = "cyclic", method: str = "mcq") -> dict:
+    from training.verifier_corpus import PAPER_TASKS, paper_choice_items
 
-    return {name: choice_report(lm, paper_choice_items(name, n, seed), calibrate, method=method)
+    return {name: choice_report(verifier, paper_choice_items(name, n, seed), calibrate, method=method)
             for name in PAPER_TASKS}
 
 
@@ -107,9 +106,9 @@ def sim_choice_items(data: Path, n: int, seed: int, k_range: tuple[int, int] = (
     as at the second steering point of an episode."""
     import random
 
-    from models.data import dataset_info, load_episodes
-    from models.verifier_corpus import ChoiceItem
     from sim.spec import shipped_specs
+    from training.data import dataset_info, load_episodes
+    from training.verifier_corpus import ChoiceItem
 
     task = (dataset_info(data).get("env_args") or {}).get("task", "")
     segments = [(ep.name, seg) for ep in load_episodes(data) for seg in ep.segments]
@@ -136,39 +135,46 @@ def sim_choice_items(data: Path, n: int, seed: int, k_range: tuple[int, int] = (
     return out
 
 
-def _load_verifier(args) -> LatentLM:
+def _load_verifier(args) -> LocalVerifier:
+    """The bundle's verifier, or a verifier adapter on a backbone, or the bare backbone."""
     from models.backbone import load_backbone
     from models.bundle import Bundle
+    from models.lm_runtime import LatentLM
+    from models.verifiers import VerifierSpec
 
     if args.bundle:
-        return Bundle.load(args.bundle, device=args.device).lm
+        return Bundle.load(args.bundle, device=args.device).verifier
     model, tok = load_backbone(args.backbone, args.device)
-    return LatentLM.for_verifier(model, tok, args.verifier_adapter)
+    lm = LatentLM(model, tok, latent_dim=1).eval()  # text only: no latents
+    if args.verifier_adapter is None:
+        return LocalVerifier(lm, VerifierSpec("base"))
+    lm.load_adapter(args.verifier_adapter, "verifier")
+    return LocalVerifier(lm, VerifierSpec("verifier"))
 
 
 def run_choice(args) -> dict:
-    from models.verifier_corpus import choice_items, judge_items
+    from training.verifier_corpus import choice_items, judge_items
 
-    lm = _load_verifier(args)
+    verifier = _load_verifier(args)
     out = {}
-    if "mcq:prior" in args.variants and not lm.position_prior:
-        lm.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", 120, args.seed + 3000)])
+    if "mcq:prior" in args.variants and not verifier.spec.position_prior:
+        verifier.measure_position_prior([(c.task, c.narrations) for c in choice_items("seen", 120, args.seed + 3000)])
     for key in args.variants:
         method, _, calibrate = key.partition(":")
-        out[key] = {split: choice_report(lm, list(choice_items(split, args.n, args.seed + 2000)), calibrate or None,
-                                         method=method) for split in ("seen", "unseen")}
-        out[key]["paper"] = paper_reports(lm, max(10, args.n // 4), args.seed, calibrate or None, method)
+        out[key] = {split: choice_report(verifier, list(choice_items(split, args.n, args.seed + 2000)),
+                                         calibrate or None, method=method) for split in ("seen", "unseen")}
+        out[key]["paper"] = paper_reports(verifier, max(10, args.n // 4), args.seed, calibrate or None, method)
         print(f"{key:11s} seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
               + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
     if args.data:  # real ground-truth narrations of a sim dataset, labelled by the shipped task specs
         sim_items = sim_choice_items(args.data, max(10, args.n // 2), args.seed)
         for key in args.variants:
             method, _, calibrate = key.partition(":")
-            out[key]["sim"] = {name: choice_report(lm, items, calibrate or None, method=method)
+            out[key]["sim"] = {name: choice_report(verifier, items, calibrate or None, method=method)
                                for name, items in sim_items.items()}
             print(f"{key:11s} sim narrations: " + "  ".join(f"{k} {v['accuracy']:.2f} (n={v['n']})"
                                                            for k, v in out[key]["sim"].items()), flush=True)
-    out["judge_accuracy"] = {split: judge_report(lm, list(judge_items(split, args.n, args.seed + 2000)))
+    out["judge_accuracy"] = {split: judge_report(verifier, list(judge_items(split, args.n, args.seed + 2000)))
                     for split in ("seen", "unseen")}
     print("judge: " + "  ".join(f"{s} acc {r['accuracy']:.3f} (tpr {r['tpr']:.2f}, tnr {r['tnr']:.2f})"
                                 for s, r in out["judge_accuracy"].items()))
@@ -196,24 +202,26 @@ def run_latency(args) -> dict:
     """Median seconds of narrate (K plans, 16 latents, ~24 new tokens) and choose (K candidates), and
     the same decode through transformers' generate() without a shared prefix, as the baseline."""
     from models.bundle import Bundle
+    from models.narrator import ADAPTER as NARRATOR_ADAPTER
 
-    lm = Bundle.load(args.bundle, device=args.device).lm
+    bundle = Bundle.load(args.bundle, device=args.device)
+    lm, verifier = bundle.lm, bundle.verifier
     torch.manual_seed(0)
     latents = torch.randn(args.k, lm.n_latents, lm.latent_dim, device=lm.device)
-    ids, start = lm.narration_prompt()
+    ids, start = bundle.narrator.prompt()
     narrations = [f"The robot grasps the cup by the {('handle', 'rim', 'body')[i % 3]} and lifts it about {3 + i} cm; "
                   "the cup stays upright." for i in range(args.k)]
     task = "Please grasp a cup from the table, but note that the handle is covered with oil"
 
     def baseline():
-        with torch.inference_mode(), lm.adapter("narrator"):
-            embeds, mask, _ = lm._batch_inputs([ids] * args.k, 0, latents, [start] * args.k)
+        with torch.inference_mode(), lm.adapter(NARRATOR_ADAPTER):
+            embeds, mask, _ = lm.batch_inputs([ids] * args.k, 0, latents, [start] * args.k)
             lm.model.generate(inputs_embeds=embeds, attention_mask=mask, max_new_tokens=args.tokens,
                               min_new_tokens=args.tokens, do_sample=False, pad_token_id=lm.pad_id)
 
     def ours():  # forced length: same token count as the baseline, whatever the model would stop at
-        with lm._inference("narrator"):
-            lm._greedy([ids] * args.k, latents, [start] * args.k, args.tokens)
+        with lm.inference(NARRATOR_ADAPTER):
+            lm.greedy([ids] * args.k, latents, [start] * args.k, args.tokens)
 
     def unshared(fn):
         def run():
@@ -225,16 +233,16 @@ def run_latency(args) -> dict:
         return run
 
     def judge():
-        lm.judge(task, narrations)
+        verifier.judge(task, narrations)
 
     out = {"device": str(lm.device), "threads": torch.get_num_threads(), "k": args.k, "new_tokens": args.tokens}
     out |= _median_times({
         "narrate_s": ours,
         "narrate_without_shared_prefix_s": unshared(ours),
         "narrate_generate_baseline_s": baseline,
-        "choose_mcq_cyclic_s": lambda: lm.choose(task, narrations, "cyclic", "mcq"),
-        "choose_mcq_one_pass_s": lambda: lm.choose(task, narrations, "none", "mcq"),
-        "choose_judge_s": lambda: lm.choose(task, narrations, method="judge"),
+        "choose_mcq_cyclic_s": lambda: verifier.choose(task, narrations, "cyclic", "mcq"),
+        "choose_mcq_one_pass_s": lambda: verifier.choose(task, narrations, "none", "mcq"),
+        "choose_judge_s": lambda: verifier.choose(task, narrations, method="judge"),
         "judge_s": judge,
         "judge_without_shared_prefix_s": unshared(judge)}, args.repeats)
     for k, v in out.items():
@@ -294,8 +302,8 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int, batch: in
     """GT accuracy of one bundle's narrations on its own held-out test episodes, from imagined latents
     (what the service sees) and from posterior latents of the real frames (Oracle)."""
     from models.bundle import Bundle
-    from models.data import dataset_info, load_episodes
-    from models.vqa import window_latents, windows
+    from training.data import dataset_info, load_episodes
+    from training.vqa import window_latents, windows
 
     b = Bundle.load(bundle_path)
     training = b.manifest.get("training") or {}
@@ -313,7 +321,7 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int, batch: in
         latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
         texts = []
         for i in range(0, len(ws), batch):
-            texts += b.lm.narrate(latents[i:i + batch])
+            texts += b.narrator.narrate(latents[i:i + batch])
         predicted = [narration_category(task, w.phase, t) for w, t in zip(ws, texts, strict=True)]
         hits = [p == w.category for p, w in zip(predicted, ws, strict=True)]
         per_cat: dict[str, list[int]] = {}
@@ -344,8 +352,3 @@ def run_narration(args) -> dict:
     print(markdown)
     return {"table": table, "bundles": reports, "markdown": markdown}
 
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m models.evaluate")
-    add_arguments(parser)
-    sys.exit(run(parser.parse_args()))

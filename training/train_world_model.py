@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import load_checkpoint, save_checkpoint
-from .data import DataFileError, Episode, WindowSampler, dataset_info, load_episodes, split_episodes
-from .normalize import MinMax
-from .world_model import PRESETS, WorldModel, WorldModelConfig
+from models.normalize import MinMax
+from models.world_model import PRESETS, WorldModel, WorldModelConfig
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.data import DataFileError, Episode, WindowSampler, dataset_info, load_episodes, split_episodes
 
 
 @dataclass

@@ -1,0 +1,295 @@
+"""The latent-aligned language model's runtime: world-model latents become soft tokens of a causal LM.
+
+A linear projector maps each latent state (stoch z ++ deter h) to one token embedding; the projected
+states replace placeholder tokens inside the backbone's own chat template. LoRA adapters live on one
+frozen backbone: `narrator` (trained with the projector on latents -> narration pairs; tied to a world
+model) and `verifier` (trained on a text-only corpus; reusable across world models). What each one is
+asked lives in models/narrator.py and models/verifiers/.
+
+Inference is batched: prompts share their longest common token prefix, computed once and expanded;
+the rest is left-padded into one batch; decoding is greedy with the KV cache; label scoring reads the
+log-likelihood of given answer tokens at the last position."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+from safetensors.torch import load_file, save_file
+from transformers import DynamicCache
+
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+LATENT_MARK = "<|latents|>"  # stands in the prompt text where the soft tokens go
+
+DEFAULT_PROMPTS = {
+    "system": "You are a robot's planning assistant.",
+    "narrate": f"Predicted robot states: {LATENT_MARK}\nDescribe what the robot does.",
+    "choose": "Task: {task}\nOptions:\n{options}\nWhich option fulfils the task best?",
+    "choose_answer": "Answer:",
+    "judge": "Task: {task}\nBehaviour: {narration}\nDoes the behaviour fulfil the task?",
+    "judge_answer": "Answer:",
+}
+
+
+@dataclass(frozen=True)
+class LoraSettings:
+    r: int = 8
+    alpha: int = 32
+    dropout: float = 0.05
+    targets: tuple[str, ...] = LORA_TARGETS
+    first_layer: int = 0  # adapt layers first_layer.. only: backward then stops there (cheaper on a CPU)
+
+    def peft_config(self, num_layers: int, random_init: bool = False):
+        from peft import LoraConfig
+
+        layers = list(range(self.first_layer, num_layers)) if self.first_layer else None
+        return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout,
+                          target_modules=list(self.targets), task_type="CAUSAL_LM",
+                          layers_to_transform=layers, init_lora_weights=not random_init)
+
+    @classmethod
+    def from_peft(cls, cfg) -> LoraSettings:
+        layers = cfg.layers_to_transform
+        return cls(cfg.r, cfg.lora_alpha, cfg.lora_dropout, tuple(sorted(cfg.target_modules)),
+                   min(layers) if layers else 0)
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "targets": list(self.targets)}
+
+
+def _common_prefix_len(seqs: Sequence[Sequence[int]]) -> int:
+    first, n = seqs[0], min(len(s) for s in seqs)
+    for i in range(n):
+        if any(s[i] != first[i] for s in seqs):
+            return i
+    return n
+
+
+def portable_adapter_config(adapter_dir: Path) -> None:
+    """peft records the backbone's local directory in adapter_config.json; keep only its name, so a
+    bundle names no path of the machine it was trained on (loading passes the backbone itself)."""
+    path = Path(adapter_dir) / "adapter_config.json"
+    cfg = json.loads(path.read_text())
+    if cfg.get("base_model_name_or_path"):
+        cfg["base_model_name_or_path"] = Path(cfg["base_model_name_or_path"]).name
+    path.write_text(json.dumps(cfg, indent=2))
+
+
+class LatentLM(nn.Module):
+    def __init__(self, model, tokenizer, latent_dim: int, n_latents: int = 16, prompts: dict | None = None,
+                 lora: LoraSettings | None = None):
+        super().__init__()
+        self.model, self.tokenizer = model, tokenizer  # model: a peft PeftModel, a merged or a bare backbone
+        self.latent_dim, self.n_latents = latent_dim, n_latents
+        self.prompts = {**DEFAULT_PROMPTS, **(prompts or {})}
+        self.lora = lora or LoraSettings()
+        self.hidden = model.get_input_embeddings().embedding_dim
+        p = model.get_input_embeddings().weight
+        self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
+        self.share_prefix = True  # run the prompts' common prefix once (off only to measure what it saves)
+        self.pad_id = tokenizer.pad_token_id
+        self.stop_ids = sorted({tokenizer.eos_token_id, tokenizer.convert_tokens_to_ids("<|im_end|>")} - {None})
+
+    # ---------------------------------------------------------------- construction and persistence
+    @classmethod
+    def create(cls, model, tokenizer, latent_dim: int, adapters: Sequence[str] = ("narrator", "verifier"),
+               lora: LoraSettings | None = None, random_init: bool = False, **kw) -> LatentLM:
+        """Fresh adapters (LoRA B = 0 unless random_init) and a fresh projector, for training."""
+        from peft import get_peft_model
+
+        lora = lora or LoraSettings()
+        config = lora.peft_config(model.config.num_hidden_layers, random_init)
+        peft_model = get_peft_model(model, config, adapter_name=adapters[0])
+        for name in adapters[1:]:
+            peft_model.add_adapter(name, lora.peft_config(model.config.num_hidden_layers, random_init))
+        return cls(peft_model, tokenizer, latent_dim, lora=lora, **kw)
+
+    @classmethod
+    def load(cls, model, tokenizer, latent_dim: int, narrator_dir: Path, projector_path: Path, **kw) -> LatentLM:
+        from peft import PeftModel
+
+        peft_model = PeftModel.from_pretrained(model, str(narrator_dir), adapter_name="narrator")
+        lora = LoraSettings.from_peft(peft_model.peft_config["narrator"])
+        lm = cls(peft_model.eval(), tokenizer, latent_dim, lora=lora, **kw)
+        lm.load_projector(projector_path)
+        return lm.eval()
+
+    def load_adapter(self, adapter_dir: Path, name: str) -> None:
+        """Add a saved peft adapter under `name` (a bare backbone becomes a peft model)."""
+        from peft import PeftModel
+
+        if self.has_adapters:
+            self.model.load_adapter(str(adapter_dir), adapter_name=name)
+        else:
+            self.model = PeftModel.from_pretrained(self.model, str(adapter_dir), adapter_name=name)
+        self.model.eval()
+
+    def load_projector(self, path: Path) -> None:
+        state = load_file(str(path))
+        w = state.get("weight")
+        if w is None or tuple(w.shape) != (self.hidden, self.latent_dim):
+            raise ValueError(f"projector: {path} holds weight {None if w is None else tuple(w.shape)}, "
+                             f"this model needs ({self.hidden}, {self.latent_dim})")
+        self.projector.load_state_dict({k: v.to(self.projector.weight.dtype) for k, v in state.items()})
+
+    def save_projector(self, path: Path) -> None:
+        save_file({k: v.detach().float().cpu().contiguous() for k, v in self.projector.state_dict().items()},
+                  str(path))
+
+    def save_adapter(self, name: str, out_dir: Path) -> None:
+        """One adapter as a standard flat peft directory (adapter_config.json + adapter_model.safetensors)."""
+        out_dir = Path(out_dir)
+        tmp = out_dir.with_name(out_dir.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.model.save_pretrained(str(tmp), selected_adapters=[name], save_embedding_layers=False)
+        src = tmp / name if (tmp / name).is_dir() else tmp  # peft nests adapters not named "default"
+        shutil.rmtree(out_dir, ignore_errors=True)
+        src.rename(out_dir)
+        shutil.rmtree(tmp, ignore_errors=True)
+        portable_adapter_config(out_dir)
+
+    @property
+    def has_adapters(self) -> bool:
+        return hasattr(self.model, "peft_config")
+
+    def has_adapter(self, name: str) -> bool:
+        return self.has_adapters and name in self.model.peft_config
+
+    def merge(self) -> None:
+        """Fold the narrator into the backbone weights for faster serving (the caller checks that
+        nothing else needs the unmodified backbone)."""
+        self.model.set_adapter("narrator")
+        self.model = self.model.merge_and_unload()
+
+    @property
+    def device(self) -> torch.device:
+        return self.projector.weight.device
+
+    # ---------------------------------------------------------------- prompts
+    def render(self, user: str, answer_prefix: str = "") -> str:
+        messages = [{"role": "system", "content": self.prompts["system"]}, {"role": "user", "content": user}]
+        text = self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        return text + answer_prefix
+
+    def encode(self, text: str) -> list[int]:
+        return self.tokenizer(text, add_special_tokens=False).input_ids
+
+    def answer_token_ids(self, answer_prefix: str, labels: Sequence[str]) -> list[int]:
+        """Token ids of ' A', ' B', ... as they follow the answer prefix; each must be one token."""
+        base = self.encode(answer_prefix)
+        ids = []
+        for label in labels:
+            full = self.encode(answer_prefix + " " + label)
+            if full[:len(base)] != base or len(full) != len(base) + 1:
+                raise ValueError(f"prompts: label {label!r} after {answer_prefix!r} is not a single token")
+            ids.append(full[-1])
+        return ids
+
+    # ---------------------------------------------------------------- batched forward
+    @contextlib.contextmanager
+    def adapter(self, name: str):
+        """Run with one adapter active ('base' = no adapter)."""
+        if not self.has_adapters:  # a bare backbone, or merged: the narrator is the backbone now
+            yield
+        elif name == "base":
+            with self.model.disable_adapter():
+                yield
+        else:
+            if name not in self.model.peft_config:
+                raise ValueError(f"adapter {name!r} is not loaded (have {sorted(self.model.peft_config)})")
+            self.model.set_adapter(name)
+            yield
+
+    def project(self, latents: torch.Tensor) -> torch.Tensor:
+        if latents.ndim != 3 or latents.shape[1:] != (self.n_latents, self.latent_dim):
+            raise ValueError(f"latents: expected [M,{self.n_latents},{self.latent_dim}], got {list(latents.shape)}")
+        return self.projector(latents.to(self.device, self.projector.weight.dtype))
+
+    def batch_inputs(self, seqs: Sequence[Sequence[int]], skip: int, latents: torch.Tensor | None,
+                     latent_starts: Sequence[int] | None):
+        """Left-padded embeddings of seqs[i][skip:], with projected latents spliced in; the mask and
+        position ids continue after `skip` already-cached prefix tokens."""
+        rows = [s[skip:] for s in seqs]
+        B, S = len(rows), max(len(r) for r in rows)
+        ids = torch.full((B, S), self.pad_id, dtype=torch.long)
+        mask = torch.zeros(B, S, dtype=torch.long)
+        for i, r in enumerate(rows):
+            ids[i, S - len(r):] = torch.tensor(r)
+            mask[i, S - len(r):] = 1
+        ids, mask = ids.to(self.device), mask.to(self.device)
+        embeds = self.model.get_input_embeddings()(ids)
+        if latents is not None:
+            slots = torch.zeros(B, S, dtype=torch.bool, device=self.device)
+            for i, r in enumerate(rows):
+                start = S - len(r) + latent_starts[i] - skip
+                slots[i, start:start + self.n_latents] = True
+            embeds = embeds.masked_scatter(slots[..., None], self.project(latents).to(embeds.dtype))
+        positions = (skip + mask.cumsum(1) - 1).clamp(min=skip)
+        return embeds, mask, positions
+
+    def _prefill(self, seqs: Sequence[Sequence[int]], latents: torch.Tensor | None = None,
+                 latent_starts: Sequence[int] | None = None):
+        """Forward the prompts: their common prefix once (batch 1, expanded), the rest in one batch.
+        Returns last-position logits [B,V], the cache, the attention mask and the last positions."""
+        B = len(seqs)
+        skip = min(_common_prefix_len(seqs), min(len(s) for s in seqs) - 1) if self.share_prefix else 0
+        if latent_starts is not None:
+            skip = min(skip, min(latent_starts))  # soft tokens differ per row even where ids agree
+        cache = DynamicCache()
+        if skip:
+            prefix = torch.tensor([list(seqs[0][:skip])], device=self.device)
+            self.model(input_ids=prefix, cache=cache, use_cache=True)
+            cache.batch_repeat_interleave(B)
+        embeds, mask, positions = self.batch_inputs(seqs, skip, latents, latent_starts)
+        attn = torch.cat([torch.ones(B, skip, dtype=mask.dtype, device=self.device), mask], 1)
+        out = self.model(inputs_embeds=embeds, attention_mask=attn, position_ids=positions,
+                         cache=cache, use_cache=True, logits_to_keep=1)
+        return out.logits[:, -1].float(), cache, attn, positions[:, -1]
+
+    def greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32) -> list[str]:
+        """Greedy continuations of the prompts (batched; each stops at an end-of-turn token)."""
+        logits, cache, attn, pos = self._prefill(seqs, latents, latent_starts)
+        B = len(seqs)
+        stop = torch.tensor(self.stop_ids, device=self.device)
+        done = torch.zeros(B, dtype=torch.bool, device=self.device)
+        tokens = []
+        for step in range(max_new_tokens):
+            nxt = torch.where(done, self.pad_id, logits.argmax(-1))
+            tokens.append(nxt)
+            done |= torch.isin(nxt, stop)
+            if done.all() or step == max_new_tokens - 1:
+                break
+            attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=self.device)], 1)
+            pos = pos + 1
+            logits = self.model(input_ids=nxt[:, None], attention_mask=attn, position_ids=pos[:, None],
+                                cache=cache, use_cache=True).logits[:, -1].float()
+        out = []
+        for row in torch.stack(tokens, 1).tolist():
+            cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
+            out.append(self.tokenizer.decode(row[:cut], skip_special_tokens=True).strip())
+        return out
+
+    def label_logprobs(self, seqs: Sequence[Sequence[int]], label_ids: Sequence[int], chunk: int = 48):
+        """Log-probabilities of the label tokens (renormalised over the labels) at each prompt's end."""
+        outs = []
+        for i in range(0, len(seqs), chunk):
+            logits = self._prefill(seqs[i:i + chunk])[0]
+            outs.append(logits[:, list(label_ids)].log_softmax(-1))
+        return torch.cat(outs).cpu()
+
+    @contextlib.contextmanager
+    def inference(self, adapter: str):
+        """Eval mode, no autograd, one adapter active; the training mode comes back afterwards."""
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode(), self.adapter(adapter):
+                yield
+        finally:
+            self.train(was_training)

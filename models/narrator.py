@@ -1,0 +1,29 @@
+"""The narrator: imagined latents -> what the robot would do, in words (the narrator LoRA adapter and
+the projector of a bundle's LatentLM)."""
+
+from __future__ import annotations
+
+import torch
+
+from models.lm_runtime import LATENT_MARK, LatentLM
+
+ADAPTER = "narrator"
+
+
+class Narrator:
+    def __init__(self, lm: LatentLM):
+        self.lm = lm
+
+    def prompt(self) -> tuple[list[int], int]:
+        """Token ids of the narration prompt with n_latents placeholders, and where they start."""
+        lm = self.lm
+        before, after = lm.render(lm.prompts["narrate"]).split(LATENT_MARK)
+        head = lm.encode(before)
+        return head + [lm.pad_id] * lm.n_latents + lm.encode(after), len(head)
+
+    def narrate(self, latents: torch.Tensor, max_new_tokens: int = 32) -> list[str]:
+        """latents [M, n_latents, D] -> M narrations (greedy, batched)."""
+        ids, start = self.prompt()
+        M = latents.shape[0]
+        with self.lm.inference(ADAPTER):
+            return self.lm.greedy([ids] * M, latents, [start] * M, max_new_tokens)
