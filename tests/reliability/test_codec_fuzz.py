@@ -80,7 +80,8 @@ GOOD_BYTES = {codec.MSGPACK: codec.encode_msgpack(GOOD), codec.JSON: codec.encod
 
 def same(a, b) -> bool:
     if isinstance(a, np.ndarray):
-        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+        # bit for bit: NaN arrays must round-trip too (np.array_equal calls NaN unequal to itself)
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
     if isinstance(a, list | tuple):
