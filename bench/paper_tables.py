@@ -23,6 +23,8 @@ from pathlib import Path
 
 import httpx
 
+from models.options import DEFAULT_K
+
 RESULTS = Path(__file__).parent / "results"
 
 
@@ -118,7 +120,8 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
     specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
     header = " | ".join(f"{s} ({sp})" for s, sp in specs)
     out = [f"# {task}: steering success (trials per cell as given, seed {meta['seed']}, "
-           f"N={meta['samples']} plans -> K=6)", "", f"| method | {header} |", "|---" * (len(specs) + 1) + "|"]
+           f"N={meta['samples']} plans -> K={DEFAULT_K})", "", f"| method | {header} |",
+           "|---" * (len(specs) + 1) + "|"]
     for m in methods:
         cells = []
         for s, _ in specs:

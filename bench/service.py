@@ -38,9 +38,11 @@ sys.path[:0] = [str(REPO), str(REPO / "clients" / "python")]
 from forewarn_client import Client  # noqa: E402
 
 from models.aggregate import aggregate_plans  # noqa: E402
-from models.world_model import downsample  # noqa: E402
+from models.options import DEFAULT_K  # noqa: E402
+from models.steering import imagine, steer  # noqa: E402
+from models.verifiers import CALIBRATIONS  # noqa: E402
+from service.metrics import STAGES  # noqa: E402
 
-STAGES = ("queue", "aggregate", "world_model", "narrate", "verify", "total")
 REASONING = ("Think about each behaviour in turn: does it fulfil the task? Then end with a line "
              "'Answer: <letter>'.")
 
@@ -108,7 +110,7 @@ def multimodal_request(info: dict, n: int, seed: int, task: str) -> dict:
         unit = starts[m] + (ends[m] - starts[m]) * tt + 0.05 * np.sin((m + 1) * np.pi * tt)
         plans.append(low + (high - low) * np.clip(unit + rng.normal(0, 0.01, unit.shape), 0, 1))
     images = {c: rng.integers(0, 256, obs["image_shape"], dtype=np.uint8) for c in obs["cameras"]}
-    return {"task": task, "plans": np.asarray(plans, np.float32), "k": 6,
+    return {"task": task, "plans": np.asarray(plans, np.float32), "k": DEFAULT_K,
             "observation": {"images": images, "proprio": rng.uniform(-0.5, 0.5, obs["proprio_dim"]).astype(np.float32)}}
 
 
@@ -226,11 +228,7 @@ def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
     modes, _ = aggregate_plans(req["plans"], k, representative="mean")
     times["aggregate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    obs = req["observation"]
-    with torch.inference_mode():
-        images = {c: torch.from_numpy(obs["images"][c][None]).to(wm.device) for c in wm.cfg.cameras}
-        latents = downsample(wm.imagine_plans(images, torch.from_numpy(obs["proprio"][None]), torch.from_numpy(modes)),
-                             lm.n_latents)
+    (latents,) = imagine(wm, [req["observation"]], [modes], lm.n_latents)
     times["world_model"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     narrations = [bundle.narrator.narrate(latents[i:i + 1])[0] for i in range(len(modes))]
@@ -242,10 +240,10 @@ def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
     return {"chosen": chosen, **{f"{s}_ms": v * 1000 for s, v in times.items()}}
 
 
-def service_pipeline_inprocess(pipeline, parsed) -> dict:
+def steer_inprocess(bundle, body: dict, options) -> dict:
     t0 = time.perf_counter()
-    res = pipeline.run([("steer", parsed)])[0]
-    return {**{f"{s}_ms": v for s, v in res["stage_ms"].items()}, "total_ms": (time.perf_counter() - t0) * 1000}
+    decision = steer(bundle, body["observation"], body["plans"], body["task"], body["k"], options)
+    return {**{f"{s}_ms": v for s, v in decision.stage_ms.items()}, "total_ms": (time.perf_counter() - t0) * 1000}
 
 
 # ---------------------------------------------------------------- main
@@ -264,7 +262,7 @@ def main() -> int:
     # one intra-op thread: on a shared 2-core machine a second one spins against other work and is
     # several times slower; raise it on a dedicated machine
     parser.add_argument("--threads", type=int, default=1, help="torch threads (server and baseline)")
-    parser.add_argument("--calibration", choices=("cyclic", "prior", "none"),
+    parser.add_argument("--calibration", choices=CALIBRATIONS,
                         help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
     parser.add_argument("--out", help="JSON output (default bench/results/service-<bundle>.json)")
@@ -275,14 +273,12 @@ def main() -> int:
     concurrency = [int(c) for c in args.concurrency.split(",")]
 
     from models.bundle import Bundle
-    from service.pipeline import Pipeline
-    from service.schemas import validate_request
     from service.settings import Settings
 
     bundle_path, origin = pick_bundle(args)
-    print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K=6", flush=True)
+    print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K={DEFAULT_K}", flush=True)
     server = ServeProcess(bundle_path, args.threads, max(concurrency), args.calibration)
-    results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": 6,
+    results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": DEFAULT_K,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
                      "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     try:
@@ -310,13 +306,12 @@ def main() -> int:
 
     print(f"  baseline (paper-style) x{args.baseline_reps} and the service pipeline in process ...", flush=True)
     bundle = Bundle.load(bundle_path, device="cpu")
-    pipeline = Pipeline(bundle, Settings(zenoh=False, max_plans=256, choice_calibration=args.calibration))
-    pipeline.warm_up()
-    parsed = validate_request("steer", body)
+    options = Settings(zenoh=False, choice_calibration=args.calibration).steer_options()  # as the server ran
+    steer_inprocess(bundle, body, options)  # warm-up: lazy initialisation out of the timings
     paper, ours = [], []
     for _ in range(args.baseline_reps):  # alternated, so that both see the same machine load
-        paper.append(paper_style_steer(bundle, body, 6, args.reasoning_tokens))
-        ours.append(service_pipeline_inprocess(pipeline, parsed))
+        paper.append(paper_style_steer(bundle, body, DEFAULT_K, args.reasoning_tokens))
+        ours.append(steer_inprocess(bundle, body, options))
     results["baseline_paper_style_ms"] = {s: stats([p[f"{s}_ms"] for p in paper]) for s in STAGES if s != "queue"}
     results["service_pipeline_inprocess_ms"] = {s: stats([p[f"{s}_ms"] for p in ours]) for s in STAGES
                                                 if s != "queue"}
@@ -326,7 +321,7 @@ def main() -> int:
         **{name: base_total / t["end_to_end_ms"]["median"] for name, t in transports.items()}}
 
     t0 = time.perf_counter()
-    labels = [aggregate_plans(body["plans"], 6)[1] for _ in range(5)][0]
+    labels = [aggregate_plans(body["plans"], DEFAULT_K)[1] for _ in range(5)][0]
     results["aggregation_ms"] = {"ours": (time.perf_counter() - t0) / 5 * 1000}
     if not args.no_tslearn:
         from sklearn.metrics import adjusted_rand_score
@@ -334,7 +329,7 @@ def main() -> int:
 
         TimeSeriesKMeans(n_clusters=2, metric="dtw", max_iter=1).fit(body["plans"][:4, :8])  # JIT compile
         t0 = time.perf_counter()
-        ref = TimeSeriesKMeans(n_clusters=6, metric="dtw", random_state=0).fit(body["plans"]).labels_
+        ref = TimeSeriesKMeans(n_clusters=DEFAULT_K, metric="dtw", random_state=0).fit(body["plans"]).labels_
         results["aggregation_ms"]["tslearn"] = (time.perf_counter() - t0) * 1000
         results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
 

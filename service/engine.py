@@ -20,6 +20,9 @@ from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass, field
 from typing import Any
 
+from models.steering import Decision
+
+from . import responses
 from .errors import DeadlineExceeded, ModelUnavailable, NotReady, Problem, QueueFull, ShuttingDown
 from .metrics import Metrics
 from .pipeline import Pipeline
@@ -246,16 +249,14 @@ class Engine:
             self.metrics.set_state(inflight=0)
         done = time.perf_counter()
         for job, res in zip(jobs, results, strict=True):
-            timings = {"queue": (start - job.received) * 1000, **res.pop("stage_ms"),
-                       "total": (done - job.received) * 1000}
-            doc = {"request_id": job.request_id, **res, "timings_ms": timings,
-                   "batch": {"size": len(jobs), "candidates": candidates}, "bundle": self.spec.bundle_id}
+            timings = {"queue": (start - job.received) * 1000, **res.stage_ms, "total": (done - job.received) * 1000}
             self.metrics.observe_job(timings)
-            if job.endpoint == "steer":
+            if isinstance(res, Decision):
                 self.metrics.record_decision({
                     "time": time.time(), "request_id": job.request_id, "transport": job.transport,
-                    "task": job.request.task[:200], "chosen": doc["chosen"], "abstain": doc["abstain"],
-                    "candidates": [{"narration": c["narration"], "score": c["score"], "p_success": c["p_success"],
-                                    "size": len(c["members"])} for c in doc["candidates"]],
+                    "task": job.request.task[:200], "chosen": res.chosen, "abstain": res.abstain,
+                    "candidates": [{"narration": c.narration, "score": c.score, "p_success": c.p_success,
+                                    "size": len(c.members)} for c in res.candidates],
                     "timings_ms": timings})
-            self._finish(job, doc)
+            self._finish(job, responses.document(job.request_id, res, getattr(job.request, "return_", None), timings,
+                                                 len(jobs), candidates, self.spec.bundle_id))

@@ -21,7 +21,7 @@ def service_info(engine, settings: Settings, bridge=None) -> dict:
     spec = engine.spec
     m = spec.manifest
     lm = m.get("lm", {})
-    wm = engine.pipeline.wm
+    wm = engine.pipeline.bundle.world_model
     return {
         "api_version": API_VERSION,
         "service_version": __version__,

@@ -11,7 +11,9 @@ from collections import deque
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-STAGES = ("queue", "aggregate", "world_model", "narrate", "verify", "total")
+from models.options import STAGES as MODEL_STAGES
+
+STAGES = ("queue", *MODEL_STAGES, "total")  # the timings_ms of every answer
 LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 WINDOW = 512  # requests kept for percentiles
 DECISIONS = 20

@@ -12,6 +12,9 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from models.options import DEFAULT_K, DEFAULT_OPTIONS, SteerOptions
+from models.verifiers import CALIBRATIONS, MAX_OPTIONS
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 _KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")  # a zenoh key-expression chunk without wildcards
 
@@ -39,30 +42,35 @@ class Settings(BaseSettings):
     # request limits (reported by /info; over them -> 413)
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
     max_plans: int = Field(256, ge=1, description="most plans per request (N, and M for narrate/verify)")
-    max_k: int = Field(16, ge=1, le=26, description="most candidate modes per steer request")
+    max_k: int = Field(16, ge=1, le=MAX_OPTIONS, description="most candidate modes per steer request")
     max_task_chars: int = Field(2000, ge=1)
-    max_narrations: int = Field(26, ge=1, le=26, description="most narrations per text-only verify request")
+    max_narrations: int = Field(MAX_OPTIONS, ge=1, le=MAX_OPTIONS,
+                                description="most narrations per text-only verify request")
     max_deadline_ms: float = Field(60_000, gt=0)
     default_deadline_ms: float = Field(30_000, gt=0)
 
     # engine
-    default_k: int = Field(6, ge=1, le=26)
+    default_k: int = Field(DEFAULT_K, ge=1, le=MAX_OPTIONS)
     queue_size: int = Field(64, ge=1, description="requests waiting beyond this get 429")
     batch_window_ms: float = Field(5.0, ge=0, description="how long a batch waits for more requests")
     max_batch: int = Field(16, ge=1, description="most requests in one batch")
-    max_batch_candidates: int = Field(128, ge=1, description="most plans imagined and narrated per batch")
+    max_batch_candidates: int = Field(DEFAULT_OPTIONS.chunk, ge=1,
+                                      description="most plans imagined and narrated per batch")
     retry_after_s: int = Field(1, ge=1)
-    abstain_threshold: float = Field(0.5, ge=0, le=1, description="no candidate with p_success >= this: abstain")
-    aggregation_seed: int = 0
+    abstain_threshold: float = Field(DEFAULT_OPTIONS.abstain_threshold, ge=0, le=1,
+                                     description="no candidate with p_success >= this: abstain")
+    aggregation_seed: int = DEFAULT_OPTIONS.aggregation_seed
     plan_representative: Literal["medoid", "mean"] = Field(
-        "medoid", description="each mode's plan: the member nearest its cluster's DTW barycenter (a plan the "
-                              "policy sampled), or the members' average (the paper's)")
+        DEFAULT_OPTIONS.representative, description="each mode's plan: the member nearest its cluster's DTW "
+                                                     "barycenter (a plan the policy sampled), or the members' "
+                                                     "average (the paper's)")
     warmup: bool = True
     drain_timeout_s: float = Field(30.0, ge=0)
-    narration_tokens: int = Field(32, ge=1, le=256)
-    choice_calibration: Literal["cyclic", "prior", "none"] | None = Field(
-        None, description="position-bias calibration of the choice (default: the bundle's); 'cyclic' asks "
-                          "K orders, 'prior' asks once and subtracts a measured prior (K times cheaper)")
+    narration_tokens: int = Field(DEFAULT_OPTIONS.narration_tokens, ge=1, le=256)
+    choice_calibration: Literal[CALIBRATIONS] | None = Field(
+        DEFAULT_OPTIONS.calibration,
+        description="position-bias calibration of the choice (default: the bundle's); 'cyclic' asks K orders, "
+                    "'prior' asks once and subtracts a measured prior (K times cheaper)")
 
     # zenoh
     zenoh: bool = Field(True, description="start the zenoh bridge")
@@ -88,6 +96,11 @@ class Settings(BaseSettings):
         if not _KEY_CHUNK.match(v) or v == "any":
             raise ValueError("server_id must be one chunk of letters, digits, '_', '-', '.' and not 'any'")
         return v
+
+    def steer_options(self) -> SteerOptions:
+        return SteerOptions(abstain_threshold=self.abstain_threshold, aggregation_seed=self.aggregation_seed,
+                            representative=self.plan_representative, narration_tokens=self.narration_tokens,
+                            calibration=self.choice_calibration, chunk=self.max_batch_candidates)
 
     def limits(self) -> dict:
         return {

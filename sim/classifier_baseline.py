@@ -14,7 +14,9 @@ import torch
 
 from models.aggregate import aggregate_plans
 from models.latent_classifier import LatentClassifier
-from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, downsample
+from models.options import DEFAULT_K
+from models.steering import imagine
+from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel
 from sim.chooser import Choice, Chooser
 from sim.spec import TaskSpec
 from training.data import load_episodes
@@ -55,18 +57,15 @@ class ClassifierChooser(Chooser):
 
     name = "classifier"
 
-    def __init__(self, directory: str | Path, k: int = 6):
+    def __init__(self, directory: str | Path, k: int = DEFAULT_K):
         self.world_model = WorldModel.load(directory)
         self.classifier = LatentClassifier.load(directory)
         self.k = k
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:
-        obs = env.observe()
         modes, _ = aggregate_plans(plans.astype(np.float32), self.k)
-        images = {c: torch.from_numpy(np.ascontiguousarray(v))[None] for c, v in obs["images"].items()}
-        proprio = torch.as_tensor(np.asarray(obs["proprio"], np.float32))[None]
-        latents = self.world_model.imagine_plans(images, proprio, torch.from_numpy(modes))
-        p = self.classifier.p_success(downsample(latents, self.classifier.config["states"]))
+        (latents,) = imagine(self.world_model, [env.observe()], [modes], self.classifier.config["states"])
+        p = self.classifier.p_success(latents)
         best = int(p.argmax())
         return Choice(modes[best], None, {"p_success": [round(float(v), 4) for v in p], "chosen": best})
 

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from models.options import DEFAULT_K
 from sim.tasks import task_names
 
 
@@ -35,10 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     scene_args(e)
     e.add_argument("--spec", default=None, help="shipped spec name or a JSON file (default: the task's training spec)")
     e.add_argument("--steer", default="base",
-                   help="base | oracle | classifier:DIR | http(s)://HOST:PORT | zenoh[:ENDPOINT]")
+                   help="base | oracle | classifier:DIR | bundle:DIR (FOREWARN in this process) | "
+                        "http(s)://HOST:PORT | zenoh[:ENDPOINT]")
     e.add_argument("--trials", type=int, default=20)
     e.add_argument("--samples", type=int, default=100, help="plans sampled from the base policy per decision")
-    e.add_argument("--k", type=int, default=6, help="modes the steering service aggregates the plans into")
+    e.add_argument("--k", type=int, default=DEFAULT_K, help="modes FOREWARN aggregates the plans into")
     e.add_argument("--out", type=Path, default=None, help="JSON result (default runs/sim_eval/<...>.json)")
     e.add_argument("--quiet", action="store_true")
 
@@ -111,7 +113,8 @@ def _evaluate(args) -> int:
                           policy=policy, env=env, progress=not args.quiet)
     finally:
         chooser.close()
-    steer_name = args.steer.split(":")[0] if args.steer.startswith(("base", "oracle", "classifier")) else "service"
+    steer_name = args.steer.split(":")[0] if args.steer.startswith(("base", "oracle", "classifier", "bundle")) \
+        else "service"
     out = args.out or Path("runs/sim_eval") / f"{args.task}_{spec.name}_{steer_name}_s{args.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

@@ -2,8 +2,8 @@
 current state, a chooser picks what to execute, and the spec judges the final outcome.
 
 Choosers: base (a random sample, i.e. the base policy alone), oracle (simulates candidates from a copy
-of the state and takes one the spec accepts), service (the FOREWARN steering service via
-forewarn_client, over HTTP or zenoh)."""
+of the state and takes one the spec accepts), bundle (FOREWARN in this process, models.steering),
+service (the FOREWARN steering service via forewarn_client, over HTTP or zenoh)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from models.options import DEFAULT_K
 from sim.chooser import Choice, Chooser
 from sim.env import TabletopEnv
 from sim.episode import episode_seeds
@@ -49,14 +50,35 @@ class OracleChooser(Chooser):
         return Choice(plans[order[0]], int(order[0]), {"simulated": len(plans), "verdict": False})
 
 
+class BundleChooser(Chooser):
+    """FOREWARN in this process: models.steering.steer over a loaded bundle."""
+
+    def __init__(self, directory: str, k: int = DEFAULT_K):
+        from models.bundle import Bundle
+
+        self.name, self.k = f"bundle:{directory}", k
+        self.bundle = Bundle.load(directory)
+
+    def choose(self, env, phase, plans, spec, rng) -> Choice:
+        from models.steering import steer
+
+        decision = steer(self.bundle, env.observe(), plans, spec.description, self.k)
+        chosen = decision.candidates[decision.chosen]
+        info = {"abstain": decision.abstain, "narration": chosen.narration, "members": len(chosen.members),
+                "timings_ms": decision.stage_ms}
+        return Choice(decision.plan, None, info)
+
+
 class ServiceChooser(Chooser):
-    """Asks a running steering service (DESIGN §4 steer). `target` is an http(s) URL, or
+    """Asks a running steering service (POST /steer). `target` is an http(s) URL, or
     zenoh[:ENDPOINT] for the zenoh frontend. The client is imported only when used."""
 
-    def __init__(self, target: str, k: int = 6, deadline_ms: float | None = None, timeout_s: float | None = None):
+    def __init__(self, target: str, k: int = DEFAULT_K, deadline_ms: float | None = None,
+                 timeout_s: float | None = None):
         is_http = target.startswith(("http://", "https://"))
         if not is_http and not (target == "zenoh" or target.startswith("zenoh:")):
-            raise ValueError(f"steer: expected base, oracle, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
+            raise ValueError(f"steer: expected base, oracle, classifier:DIR, bundle:DIR, an http(s) URL or "
+                             f"zenoh[:ENDPOINT], got {target!r}")
         try:
             from forewarn_client import Client
         except ImportError:
@@ -83,7 +105,7 @@ class ServiceChooser(Chooser):
         self.client.close()
 
 
-def make_chooser(steer: str, k: int = 6) -> Chooser:
+def make_chooser(steer: str, k: int = DEFAULT_K) -> Chooser:
     if steer == "base":
         return BaseChooser()
     if steer == "oracle":
@@ -92,6 +114,8 @@ def make_chooser(steer: str, k: int = 6) -> Chooser:
         from sim.classifier_baseline import ClassifierChooser
 
         return ClassifierChooser(steer.partition(":")[2], k=k)
+    if steer.startswith("bundle:"):
+        return BundleChooser(steer.partition(":")[2], k=k)
     return ServiceChooser(steer, k=k)
 
 

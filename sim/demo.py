@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from forewarn_client import Client
 
+    from models.options import DEFAULT_K
     from models.world_model import WorldModel
     from sim.env import TabletopEnv
     from sim.episode import episode_seeds
@@ -48,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
             for phase in env.task.phases:
                 plans, _ = policy.sample(env, phase, 100, rng)
                 obs = env.observe()
-                reply = client.steer(task=spec.description, observation=obs, plans=plans.astype(np.float32), k=6)
+                reply = client.steer(task=spec.description, observation=obs, plans=plans.astype(np.float32),
+                                     k=DEFAULT_K)
                 print(f"\ntrial {trial} {phase}: {len(plans)} plans -> {len(reply['candidates'])} candidates, "
                       f"total {reply['timings_ms']['total']:.0f} ms "
                       f"({', '.join(f'{k} {v:.0f}' for k, v in reply['timings_ms'].items() if k != 'total')})")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from models.options import DEFAULT_K
 from models.verifiers.local import LocalVerifier
 
 # ------------------------------------------------------------------------------------ category matcher
@@ -269,14 +270,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                          "(none = raw, shows the bias), or per-candidate judgement")
     lat = sub.add_parser("latency", help="median latency of narrate / choose / judge")
     lat.add_argument("--bundle", type=Path, required=True)
-    lat.add_argument("--k", type=int, default=6)
+    lat.add_argument("--k", type=int, default=DEFAULT_K)
     lat.add_argument("--tokens", type=int, default=24)
     lat.add_argument("--repeats", type=int, default=5)
     na = sub.add_parser("narration", help="GT accuracy of narrations, imagined vs oracle latents")
     na.add_argument("--bundle", type=Path, nargs="+", required=True, help="one bundle per training seed")
     na.add_argument("--data", type=Path, required=True, help="HDF5 dataset (its held-out episodes are used)")
     na.add_argument("--episodes", type=int, default=50, help="test episodes (taken from each bundle's split)")
-    for s in (ch, lat, na):
+    se = sub.add_parser("sensitivity", help="does the verifier's choice flip when the task flips (held-out pairs)")
+    src = se.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
+    src.add_argument("--cross-encoder", type=Path, help="a train-cross-encoder verifier directory")
+    se.add_argument("--objects", nargs="+", help="pair objects (default: the bundle's task's)")
+    se.add_argument("--split", choices=["eval", "dev"], default="eval")
+    for s in (ch, lat, na, se):
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
         s.add_argument("--threads", type=int, help="torch CPU threads")
@@ -286,7 +293,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = {"choice": run_choice, "latency": run_latency, "narration": run_narration}[args.what](args)
+    from training import sensitivity
+
+    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "sensitivity": sensitivity.run}
+    result = runs[args.what](args)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from models.steering import imagine
 from models.world_model import WorldModel, downsample
 from training.data import DataFileError, Episode, load_episodes, split_episodes
 
@@ -73,16 +74,15 @@ def window_latents(wm: WorldModel, items: list[Window], oracle: bool = False, n:
         if len(lengths) != 1:  # windows in one batch must share T; group them
             out += [window_latents(wm, [w], oracle, n, 1, False) for w in chunk]
             continue
-        plans = torch.from_numpy(np.stack([w.episode.actions[w.start:w.end] for w in chunk]))
         if oracle:
+            plans = torch.from_numpy(np.stack([w.episode.actions[w.start:w.end] for w in chunk]))
             images = {c: torch.from_numpy(np.stack([w.episode.images[c][w.start:w.end] for w in chunk])) for c in cams}
             proprio = torch.from_numpy(np.stack([w.episode.proprio[w.start:w.end] for w in chunk]))
-            lat = wm.posterior_latents(images, proprio, plans)
-        else:
-            images = {c: torch.from_numpy(np.stack([w.episode.images[c][w.start] for w in chunk])) for c in cams}
-            proprio = torch.from_numpy(np.stack([w.episode.proprio[w.start] for w in chunk]))
-            lat = wm.imagine_plans(images, proprio, plans)
-        out.append(downsample(lat, n).float().cpu())
+            out.append(downsample(wm.posterior_latents(images, proprio, plans), n).float().cpu())
+        else:  # each window's plan from its first observation
+            observations = [{"images": {c: w.episode.images[c][w.start] for c in cams},
+                             "proprio": w.episode.proprio[w.start]} for w in chunk]
+            out += imagine(wm, observations, [w.episode.actions[w.start:w.end][None] for w in chunk], n)
     return torch.cat(out) if out else torch.zeros(0, n, wm.latent_dim)
 
 

@@ -14,9 +14,9 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-import torch
+if TYPE_CHECKING:  # annotations only: this module is imported without torch (service settings)
+    import torch
 
-if TYPE_CHECKING:
     from models.lm_runtime import LatentLM
 
 LABELS = string.ascii_uppercase  # option labels of a multiple-choice prompt

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from service.cli import main as forewarn
-from sim.closed_loop import ServiceChooser
+from sim.closed_loop import ServiceChooser, make_chooser
 from sim.policy import BasePolicy
 from sim.spec import load_spec
 from sim.tasks.cup import NARRATIONS
@@ -71,6 +71,18 @@ def test_service_chooser_returns_an_executable_plan_with_its_narration(service, 
     assert choice.plan.shape == (64, 8) and choice.plan.dtype == np.float32 and np.isfinite(choice.plan).all()
     assert isinstance(choice.info["narration"], str) and choice.info["timings_ms"]["total"] > 0
     assert 1 <= choice.info["members"] <= 24 and isinstance(choice.info["abstain"], bool)
+    assert cup_env.execute(choice.plan, "grasp").category in CUP_CATEGORIES
+
+
+def test_bundle_chooser_steers_in_process(service, cup_env):
+    cup_env.reset(7)
+    plans, _ = BasePolicy(cup_env.task).sample(cup_env, "grasp", 24, np.random.default_rng(0))
+    chooser = make_chooser(f"bundle:{service['bundle']}", k=3)
+    choice = chooser.choose(cup_env, "grasp", plans, load_spec("cup_serve"), np.random.default_rng(0))
+    assert choice.plan.shape == (64, 8) and choice.plan.dtype == np.float32 and np.isfinite(choice.plan).all()
+    assert isinstance(choice.info["narration"], str) and choice.info["timings_ms"]["narrate"] > 0
+    assert 1 <= choice.info["members"] <= 24 and isinstance(choice.info["abstain"], bool)
+    assert any(np.array_equal(choice.plan, p) for p in plans.astype(np.float32))  # a medoid: a sampled plan
     assert cup_env.execute(choice.plan, "grasp").category in CUP_CATEGORIES
 
 

@@ -1,0 +1,213 @@
+"""The FOREWARN method over a bundle: aggregate the policy's N plans into K modes, imagine each mode's
+latent future with the world model, narrate it, choose the mode that fits the task and judge every
+mode (abstain when none is judged acceptable).
+
+`steer` decides for one observation. `run_batch` computes a batch of steer, narrate and verify queries
+with one world-model rollout, one narration decode and one choose/judge pass, which is what the
+service's engine runs; `imagine` is the world-model stage on its own (imagine, then keep the states the
+LM reads)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from models.aggregate import aggregate_plans
+from models.bundle import Bundle
+from models.options import DEFAULT_K, DEFAULT_OPTIONS, STAGES, SteerOptions
+from models.verifiers import MAX_OPTIONS, Verifier
+from models.world_model import WorldModel, downsample
+
+QUERY_KINDS = ("steer", "narrate", "verify")
+
+Observation = Mapping  # {"images": {camera: uint8 [H, W, 3]}, "proprio": float32 [D]}
+
+
+@dataclass
+class Query:
+    """One item of a batch. steer: task, observation, plans [N,T,A], k. narrate: observation, plans.
+    verify: task and either observation + plans or narrations."""
+
+    kind: str
+    task: str | None = None
+    observation: Observation | None = None
+    plans: np.ndarray | None = None
+    narrations: Sequence[str] | None = None
+    k: int | None = None
+
+    def __post_init__(self):
+        if self.kind not in QUERY_KINDS:
+            raise ValueError(f"kind: {self.kind!r} is not one of {QUERY_KINDS}")
+
+
+@dataclass
+class Candidate:
+    plan: np.ndarray  # [T, A]: the mode's representative plan
+    members: list[int]  # the input plans in this mode
+    narration: str
+    score: float  # choice probability
+    p_success: float
+    ok: bool  # p_success >= the threshold
+    latents: np.ndarray  # [n_latents, D]: what the narrator read
+
+
+@dataclass
+class Decision:
+    """A steer query's answer: `chosen` indexes `candidates` (the best even when abstaining)."""
+
+    chosen: int
+    candidates: list[Candidate]
+    abstain: bool  # no candidate is acceptable
+    threshold: float
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def plan(self) -> np.ndarray:
+        return self.candidates[self.chosen].plan
+
+
+@dataclass
+class Narrated:
+    narrations: list[str]
+    latents: list[np.ndarray]  # per plan [n_latents, D]
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Verdict:
+    ok: bool
+    p_success: float
+    narration: str
+
+
+@dataclass
+class Verified:
+    results: list[Verdict]
+    threshold: float
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000
+
+
+@torch.no_grad()
+def imagine(world_model: WorldModel, observations: Sequence[Observation], plans: Sequence[np.ndarray], n: int,
+            chunk: int | None = None) -> list[torch.Tensor]:
+    """Latent futures of each observation's plans [M_i, T, A], downsampled to n evenly spaced states:
+    per observation float32 [M_i, n, D] on the CPU. All plans roll out together, `chunk` at a time."""
+    device = world_model.device
+    images = {cam: torch.from_numpy(np.stack([o["images"][cam] for o in observations])).to(device)
+              for cam in world_model.cfg.cameras}
+    proprio = torch.from_numpy(np.stack([np.asarray(o["proprio"], np.float32) for o in observations])).to(device)
+    counts = [len(p) for p in plans]
+    all_plans = torch.from_numpy(np.concatenate(plans)).to(device)
+    owner = torch.repeat_interleave(torch.arange(len(plans)), torch.tensor(counts))
+    step = chunk or max(1, len(all_plans))
+    out = []
+    for s in range(0, len(all_plans), step):
+        lat = world_model.imagine_plans(images, proprio, all_plans[s:s + step], obs_index=owner[s:s + step])
+        out.append(downsample(lat, n).float().cpu())
+    return list(torch.cat(out).split(counts))
+
+
+def _narrate(bundle: Bundle, latents: torch.Tensor, options: SteerOptions) -> list[str]:
+    out = []
+    for s in range(0, len(latents), options.chunk):
+        out += bundle.narrator.narrate(latents[s:s + options.chunk], max_new_tokens=options.narration_tokens)
+    return out
+
+
+def _judge(verifier: Verifier, items: Sequence[tuple[str, list[str]]]) -> list[torch.Tensor]:
+    """A judge item takes at most MAX_OPTIONS narrations; longer ones are split into several items of
+    one batched call and put back together."""
+    parts, sizes = [], []
+    for task, narrations in items:
+        chunks = [narrations[s:s + MAX_OPTIONS] for s in range(0, len(narrations), MAX_OPTIONS)]
+        parts += [(task, c) for c in chunks]
+        sizes.append(len(chunks))
+    flat = verifier.judge_many(parts) if parts else []
+    out, offset = [], 0
+    for size in sizes:
+        out.append(torch.cat(flat[offset:offset + size]))
+        offset += size
+    return out
+
+
+@torch.inference_mode()
+def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = DEFAULT_OPTIONS) -> list:
+    """One answer per query: a Decision (steer), Narrated (narrate) or Verified (verify), each with
+    its stage times. Stages shared by the batch count in full for every query that used them."""
+    n = len(queries)
+    stage = [dict.fromkeys(STAGES, 0.0) for _ in range(n)]
+    cands: list[np.ndarray | None] = [None] * n
+    members: list[list[list[int]] | None] = [None] * n
+    for i, q in enumerate(queries):
+        if q.kind == "steer":
+            t0 = time.perf_counter()
+            modes, labels = aggregate_plans(q.plans, q.k or DEFAULT_K, seed=options.aggregation_seed,
+                                            representative=options.representative)
+            cands[i], members[i] = modes, [np.flatnonzero(labels == c).tolist() for c in range(len(modes))]
+            stage[i]["aggregate"] = _ms(t0)
+        elif q.plans is not None:
+            cands[i] = q.plans
+    imagined = [i for i in range(n) if cands[i] is not None]
+
+    latents: list[torch.Tensor | None] = [None] * n
+    narrations: list[list[str] | None] = [None] * n
+    if imagined:
+        t0 = time.perf_counter()
+        futures = imagine(bundle.world_model, [queries[i].observation for i in imagined], [cands[i] for i in imagined],
+                          bundle.lm.n_latents, options.chunk)
+        t_wm = _ms(t0)
+        t0 = time.perf_counter()
+        flat = _narrate(bundle, torch.cat(futures), options)
+        t_narrate = _ms(t0)
+        offset = 0
+        for i, lat in zip(imagined, futures, strict=True):
+            latents[i] = lat
+            narrations[i], offset = flat[offset:offset + len(lat)], offset + len(lat)
+            stage[i]["world_model"], stage[i]["narrate"] = t_wm, t_narrate
+    for i, q in enumerate(queries):
+        if q.kind == "verify" and q.narrations is not None:
+            narrations[i] = list(q.narrations)
+
+    t0 = time.perf_counter()
+    steer = [i for i in range(n) if queries[i].kind == "steer"]
+    judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
+    items = [(queries[i].task, narrations[i]) for i in steer]
+    calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
+    scores = dict(zip(steer, bundle.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
+    p_success = dict(zip(judged, _judge(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
+                         strict=True)) if judged else {}
+    t_verify = _ms(t0)
+    for i in judged:
+        stage[i]["verify"] = t_verify
+
+    threshold = options.abstain_threshold
+    out = []
+    for i, q in enumerate(queries):
+        if q.kind == "steer":
+            score, p = scores[i].float().numpy(), p_success[i].float().numpy()
+            candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), float(p[c]),
+                                    bool(p[c] >= threshold), latents[i][c].numpy()) for c in range(len(cands[i]))]
+            out.append(Decision(int(score.argmax()), candidates, not any(c.ok for c in candidates), threshold,
+                                stage[i]))
+        elif q.kind == "narrate":
+            out.append(Narrated(narrations[i], list(latents[i].numpy()), stage[i]))
+        else:
+            out.append(Verified([Verdict(bool(p >= threshold), float(p), t)
+                                 for p, t in zip(p_success[i].float().tolist(), narrations[i], strict=True)],
+                                threshold, stage[i]))
+    return out
+
+
+def steer(bundle: Bundle, observation: Observation, plans: np.ndarray, task: str, k: int = DEFAULT_K,
+          options: SteerOptions = DEFAULT_OPTIONS) -> Decision:
+    """Which of the policy's plans [N, T, A] (float32, the robot's units) fulfils `task` at this
+    observation: the decision over the K modes of the plans."""
+    return run_batch(bundle, [Query("steer", task, observation, np.asarray(plans, np.float32), k=k)], options)[0]

@@ -1,0 +1,36 @@
+"""The answer documents of /steer, /narrate and /verify (and their zenoh queryables), built in one place
+from the models.steering answers; schemas.SteerResponse, NarrateResponse and VerifyResponse document
+their shape. Plain dicts, so that msgpack carries the arrays as binary."""
+
+from __future__ import annotations
+
+from models.steering import Candidate, Decision, Narrated, Verified
+
+from .schemas import ReturnFlags
+
+
+def _candidate(c: Candidate, flags: ReturnFlags) -> dict:
+    doc = {"members": c.members, "narration": c.narration, "score": c.score, "p_success": c.p_success, "ok": c.ok}
+    if flags.plans:
+        doc["plan"] = c.plan
+    if flags.latents:
+        doc["latents"] = c.latents
+    return doc
+
+
+def body(result: Decision | Narrated | Verified, flags: ReturnFlags | None) -> dict:
+    """The endpoint-specific part of an answer; `flags` are the request's `return` (steer, narrate)."""
+    if isinstance(result, Decision):
+        return {"chosen": result.chosen, "plan": result.plan,
+                "candidates": [_candidate(c, flags) for c in result.candidates], "abstain": result.abstain,
+                "threshold": result.threshold}
+    if isinstance(result, Narrated):
+        return {"narrations": result.narrations, **({"latents": result.latents} if flags.latents else {})}
+    return {"results": [{"ok": v.ok, "p_success": v.p_success, "narration": v.narration} for v in result.results],
+            "threshold": result.threshold}
+
+
+def document(request_id: str, result: Decision | Narrated | Verified, flags: ReturnFlags | None,
+             timings_ms: dict[str, float], batch_size: int, batch_candidates: int, bundle_id: str) -> dict:
+    return {"request_id": request_id, **body(result, flags), "timings_ms": timings_ms,
+            "batch": {"size": batch_size, "candidates": batch_candidates}, "bundle": bundle_id}
