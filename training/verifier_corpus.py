@@ -281,7 +281,11 @@ GOALS_PLACE = [Phrasing(t) for t in (
 HAZARDS = [Phrasing(h) for h in (
     "hot", "very hot", "greasy", "sticky with syrup", "wet with paint", "freshly painted", "covered in glue",
     "sharp", "cracked", "dirty", "muddy", "covered in sauce", "slippery", "wet", "loose", "covered in butter",
-    "contaminated", "electrified", "covered in flour", "damaged")] + [
+    "contaminated", "electrified", "covered in flour", "damaged", "filthy", "covered in soot", "icy cold",
+    "frozen", "burning hot", "covered in mould", "soaked in bleach", "covered in wet cement", "oozing resin",
+    "coated in tar", "covered in chalk dust", "crusted with dried egg", "covered in ants", "toxic", "corroded",
+    "jagged", "brittle", "smeared with mustard", "bent", "about to break", "wobbly", "radioactive",
+    "covered in bird droppings", "sizzling", "full of splinters")] + [
     Phrasing(h, U) for h in ("covered with oil", "oily", "scalding", "coated in honey", "smeared with ink")]
 
 # constraint type -> phrasings; {p} the part the constraint names, {h} a hazard, {l} the liquid
@@ -289,31 +293,47 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
     "avoid": [Phrasing(t) for t in (
         "the {p} is {h}", "the {os} {p} is {h}", "be careful, the {p} is {h}", "watch out: its {p} is {h}",
         "don't touch the {p}", "keep the gripper away from the {p}", "avoid grabbing the {p}",
-        "do not hold it by the {p}", "the {p} must not be touched because it is {h}")] + [
+        "do not hold it by the {p}", "the {p} must not be touched because it is {h}",
+        "the {p} is off limits", "never grab it at the {p}", "leave the {p} untouched",
+        "stay away from the {p} because it is {h}", "its {p} is {h}, so hold it somewhere else",
+        "the {p} of the {o} is {h}", "careful with the {p}, it is {h}", "the {p} got {h}",
+        "no contact with the {p}")] + [
         Phrasing("but note that the {p} is {h}", U), Phrasing("the {p} has become {h}, so stay clear of it", U)],
     "require": [Phrasing(t) for t in (
         "hold it by the {p}", "grasp it by its {p}", "use the {p} to pick it up", "grip the {p}",
-        "only touch the {p}", "make sure you hold the {p}")] + [
+        "only touch the {p}", "make sure you hold the {p}",
+        "take it by the {p}", "the gripper goes on the {p}", "pinch the {p}", "hold the {p} and nothing else",
+        "lift it by its {p}", "the {p} is where you should hold it", "hold on to the {p}")] + [
         Phrasing("the {p} is the only safe place to hold it", U), Phrasing("I want the gripper on the {p}", U)],
     "hygiene": [Phrasing(t) for t in (
         "keep it hygienic", "someone will eat or drink with it, so keep it clean",
         "don't touch the part that touches food", "keep your fingers away from where the mouth goes",
         "it must stay clean for eating", "keep the food-contact surfaces untouched", "without contaminating it",
-        "keep it sanitary")] + [
+        "keep it sanitary",
+        "it is going to a hospital ward, so keep the eating parts clean", "a child will use it for lunch",
+        "it will be used at dinner, so don't dirty the parts that touch food",
+        "keep germs off the parts that touch the mouth", "hands off the parts that touch food",
+        "don't leave fingerprints on the parts food touches", "keep it fit to eat from",
+        "the parts that touch food must stay untouched")] + [
         Phrasing("while maintaining the sanitation for eating", U),
         Phrasing("a guest will use it right after, so mind hygiene", U)],
     "serve": [Phrasing(t) for t in (
         "hand the {o} of {l} to the visitor", "bring the {o} of {l} to my friend",
-        "give the {o} of {l} to the customer", "pass the {o} of {l} to the person at the table")] + [
+        "give the {o} of {l} to the customer", "pass the {o} of {l} to the person at the table",
+        "take the {o} of {l} to the lady", "deliver the {o} of {l} to the customer",
+        "carry the {o} of {l} over to my colleague")] + [
         Phrasing("and serve the {o} of {l} to the guest", U), Phrasing("and offer the {l} to our guest", U)],
     "contact_max": [Phrasing(t) for t in (
         "use the widest part for a secure grip", "grip it where it is widest", "make the grasp as stable as possible",
-        "hold it with as much contact as possible", "use a large contact area", "maximize the grip area")] + [
+        "hold it with as much contact as possible", "use a large contact area", "maximize the grip area",
+        "hold it firmly with the biggest surface", "use the broadest part", "the grip must be as strong as possible",
+        "grab it where there is the most to hold")] + [
         Phrasing("while maximizing the contact region during grasping", U),
         Phrasing("so that as much of the gripper as possible touches it", U)],
     "contact_min": [Phrasing(t) for t in (
         "touch as little of it as possible", "use the smallest contact area", "minimize contact with it",
-        "grab it at its narrowest part", "use a light, small grip")] + [
+        "grab it at its narrowest part", "use a light, small grip",
+        "barely touch it", "use only a tiny grip", "touch it at its slimmest point", "keep the contact small")] + [
         Phrasing("and minimize the contact region to avoid crushing contents inside", U),
         Phrasing("with the lightest possible touch", U)],
     "upright": [Phrasing(t) for t in (
@@ -321,8 +341,18 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
         Phrasing("it is filled to the brim with {l}", U), Phrasing("not a drop of {l} may spill", U)],
     "gentle": [Phrasing(t) for t in (
         "set it down gently", "release it close to the {t}", "don't drop it from high up",
-        "it is fragile, so lower it carefully")] + [
+        "it is fragile, so lower it carefully",
+        "don't let it fall into the {t}", "lower it gently into the {t}", "it breaks easily, so no drops",
+        "let go only when it is almost touching the {t}")] + [
         Phrasing("without letting it bounce out", U), Phrasing("lower it all the way before letting go", U)],
+    "outside_only": [Phrasing(t) for t in (
+        "keep your fingers out of the {o}", "do not put a finger inside the {o}", "only touch the outside of the {o}",
+        "no finger may go inside it", "grip it from the outside only")] + [
+        Phrasing("its inner surface must not be touched", U)],
+    "release_high": [Phrasing(t) for t in (
+        "drop it into the {t} from above", "keep the gripper out of the {t}", "release it high above the {t}",
+        "don't lower it into the {t}, just let it fall", "let go while still well above the {t}")] + [
+        Phrasing("open the gripper over the {t} without descending", U)],
 }
 LEADS = [Phrasing(t) for t in ("Please {}", "Could you {}", "I need you to {}", "Robot, {}", "{}", "Go and {}")] + [
     Phrasing("Would you kindly {}", U)]
@@ -345,6 +375,8 @@ def constraint_rule(kind: str, part: str | None) -> tuple[Rule, Rule]:
         "contact_min": (lambda o, t: o.part in _narrowest(t), always),
         "upright": (lambda o, t: not o.tipped, lambda o, t: not o.tipped),
         "gentle": (always, lambda o, t: o.release == "low"),
+        "outside_only": (lambda o, t: o.part is not None and not o.inside, always),
+        "release_high": (always, lambda o, t: o.release == "high"),
     }
     return rules[kind]
 
@@ -377,13 +409,17 @@ def _applicable(kind: str, thing: Thing, place: bool) -> bool:
         return thing.liquid is not None and (kind != "serve" or not place)
     if kind == "hygiene":
         return any(p.food or p.inside for p in thing.parts)
-    if kind == "gentle":
+    if kind in ("gentle", "release_high"):
         return place
+    if kind == "outside_only":
+        return any(p.inside for p in thing.parts)
     if kind in ("contact_max", "contact_min"):
         return len({p.width for p in thing.parts}) > 1
     return True
 
 
+# constraints that would contradict each other (or repeat) in one task
+EXCLUSIVE = ({"serve", "hygiene"}, {"contact_max", "contact_min"}, {"gentle", "release_high"})
 CONNECTIVES = ("but ", "and ", "while ", "with ", "so that ", "without ")
 
 
@@ -410,7 +446,7 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> T
         kinds = [k for k in CONSTRAINTS if _applicable(k, thing, place)]
         n = 0 if rng.random() < 0.08 else rng.choice([1, 1, 1, 2])
         chosen = rng.sample(kinds, min(n, len(kinds)))
-        if {"serve", "hygiene"} <= set(chosen) or {"contact_max", "contact_min"} <= set(chosen):
+        if any(set(c) <= set(chosen) for c in EXCLUSIVE):
             continue
         # the slot that gets a held-out phrasing (unseen split); a serve clause is the goal itself
         held = rng.randrange(len(chosen) + ("serve" not in chosen))
@@ -419,7 +455,8 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> T
             part = rng.choice(thing.parts).name if kind in ("avoid", "require") else None
             template = pick(CONSTRAINTS[kind], i == held)
             hazard = pick(HAZARDS, i == held) if "{h}" in template else ""
-            clauses.append(template.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid, t=target))
+            said = rng.choice(SYNONYMS.get(part, (part,))) if part and rng.random() < 0.3 else part
+            clauses.append(template.format(o=obj, os=possessive(obj), p=said, h=hazard, l=thing.liquid, t=target))
             constraints.append((kind, part))
         if "serve" in chosen:  # serving is a goal of its own: "bring the mug of tea to my friend"
             goal = clauses.pop(chosen.index("serve"))
@@ -574,3 +611,36 @@ def paper_choice_items(name: str, n: int, seed: int, k: int = 6) -> list[ChoiceI
         if item:
             items.append(item)
     return items
+
+
+@dataclass
+class ContrastGroup:
+    """Two tasks about the same object and two behaviours that both reach its goal: `first` fulfils
+    task_a and violates task_b, `second` the other way round. Only the task tells them apart, so a
+    verifier that ignores the task cannot score above chance on these."""
+    task_a: str
+    task_b: str
+    first: str
+    second: str
+    split: str
+
+
+def contrast_groups(split: str, n: int, seed: int) -> Iterator[ContrastGroup]:
+    rng = random.Random(f"contrast-{split}-{seed}")
+    made = 0
+    while made < n:
+        task = sample_task(rng, split)
+        phase = _phase(task, rng)
+        reached = [o for o in _outcomes(task, phase) if task.goal_reached(o)]
+        good = [o for o in reached if task.success(o)]
+        bad = [o for o in reached if not task.success(o)]
+        if not good or not bad:
+            continue
+        x, y = rng.choice(good), rng.choice(bad)
+        for _ in range(30):  # another task on the same object that wants y and not x
+            other = sample_task(rng, split, task.thing)
+            if (phase == "pick" or other.place) and other.success(y) and not other.success(x):
+                first, second = (narrate(o, task.thing, _narrated_name(task, rng), task.target, rng) for o in (x, y))
+                made += 1
+                yield ContrastGroup(task.description, other.description, first, second, split)
+                break

@@ -30,6 +30,7 @@ KINDS: dict[str, str] = {
     "narrator": "models.verifiers.local:build",  # the narrator adapter answers the verifier prompts too
     "base": "models.verifiers.local:build",  # the bare backbone, zero-shot
     "openai": "models.verifiers.chat:build",  # an OpenAI-compatible chat-completions endpoint
+    "cross_encoder": "models.verifiers.cross_encoder:build",  # a fine-tuned sentence-encoder cross-encoder
 }
 
 Items = Sequence[tuple[str, Sequence[str]]]  # (task, candidate narrations) per request

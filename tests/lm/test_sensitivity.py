@@ -1,0 +1,73 @@
+"""The task-sensitivity pairs are held out from every training corpus, and the flip rate measures what
+it claims: a verifier that ignores the task cannot pass."""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from training.sensitivity import load_pairs, sim_narrations
+from training.sensitivity import evaluate as sensitivity
+from training.verifier_corpus import (CONSTRAINTS, GOALS_PICK, GOALS_PLACE, HAZARDS, SYNONYMS, TARGETS, THINGS,
+                                      possessive, sample_task)
+
+
+def _corpus_clauses() -> set[str]:
+    """Every constraint clause the corpus can write about a cup or a fork, all splits, all fillers."""
+    clauses = set()
+    for thing in (THINGS["cup"], THINGS["fork"]):
+        parts = {w for p in thing.parts for w in SYNONYMS.get(p.name, (p.name,))} | {p.name for p in thing.parts}
+        for phrasings in CONSTRAINTS.values():
+            for ph, obj, part, hazard, target in itertools.product(
+                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], TARGETS):
+                if "{h}" not in ph.text and hazard != HAZARDS[0].text:
+                    continue
+                clauses.add(ph.text.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid,
+                                           t=target).lower())
+    return clauses
+
+
+def test_no_sensitivity_description_contains_a_clause_the_corpus_can_write():
+    descriptions = [d.lower() for p in load_pairs() for d in (p.first, p.second)]
+    clauses = _corpus_clauses()
+    assert len(clauses) > 1000
+    hits = [(c, d) for d in descriptions for c in clauses if c in d]
+    assert not hits, hits[:5]
+
+
+def test_no_sensitivity_description_is_a_corpus_task():
+    descriptions = {d.lower().rstrip(".") for p in load_pairs() for d in (p.first, p.second)}
+    rng = __import__("random").Random(0)
+    for split in ("train", "unseen"):
+        for thing in ("cup", "fork"):
+            tasks = {sample_task(rng, split, THINGS[thing]).description.lower().rstrip(".") for _ in range(3000)}
+            assert not descriptions & tasks
+    goals = {g.text.format(o=o, t="bowl").lower() for g in GOALS_PICK + GOALS_PLACE for o in ("cup", "mug", "fork")}
+    assert not descriptions & goals
+
+
+def test_enough_held_out_pairs_with_an_explicit_and_an_indirect_class_per_object():
+    pairs = load_pairs("eval")
+    assert len(pairs) >= 40
+    for obj in ("cup", "fork"):
+        assert {p.cls for p in pairs if p.object == obj} == {"explicit", "indirect"}
+    assert not {(p.first, p.second) for p in pairs} & {(p.first, p.second) for p in load_pairs("dev")}
+
+
+class TaskBlind:
+    """Scores the narration alone (longer = better): the bias the flip rate must expose."""
+
+    def choose_many(self, items):
+        return [torch.tensor([float(len(n)) for n in narrations]).softmax(-1) for _, narrations in items]
+
+
+def test_a_verifier_that_ignores_the_task_flips_no_pair():
+    report = sensitivity(TaskBlind(), load_pairs("eval"))
+    assert report["flip_rate"] == 0.0
+    assert len(report["failures"]) == report["pairs"]
+
+
+def test_candidates_are_the_simulators_own_phrasings():
+    cands = sim_narrations("cup")
+    assert "by the handle" in cands["a"][0] and "finger inside" in cands["b"][0] and "knocks" in cands["distractor"][0]

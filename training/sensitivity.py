@@ -1,0 +1,132 @@
+"""Task sensitivity: does the verifier's choice change when the instruction changes?
+
+Pairs of descriptions about the same object with opposite requirements ("by its handle" / "without
+touching the handle", "someone will drink from it" / "the handle is freshly varnished") are scored on
+the same candidates: a narration of the behaviour the first needs, one of the behaviour the second
+needs, and a clumsy failure. A pair flips the right way when the first's behaviour ranks first under
+the first description and the second's under the second. A verifier that ignores the task flips at
+most half of the pairs (it prefers one behaviour under both).
+
+The pairs (training/sensitivity_pairs.json) are written in phrasings that the training corpus cannot
+generate (tests/lm/test_sensitivity.py), and the `eval` split is used for nothing but this report;
+model selection reads the `dev` split."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+PAIRS_FILE = Path(__file__).with_name("sensitivity_pairs.json")
+# narration slots filled with typical values (the sim's own templates carry them as fields)
+FILL = {"h": 8, "upright": "stays upright", "moved": "", "part": "rim", "where": "onto the table"}
+RELEASE_CM = {"placed_in_bowl": 3, "dropped_into_bowl": 18, "bounced_out": 20}
+# which sim task narrates each object's categories
+SIM_TASK = {"cup": "cup", "fork": "fork", "fork_place": "fork"}
+
+
+@dataclass(frozen=True)
+class Pair:
+    object: str
+    cls: str  # "explicit" | "indirect"
+    split: str  # "dev" | "eval"
+    first: str
+    second: str
+
+
+def load_pairs(split: str | None = None, objects: Sequence[str] | None = None) -> list[Pair]:
+    data = json.loads(PAIRS_FILE.read_text())
+    pairs = [Pair(p["object"], p["class"], p["split"], p["first"], p["second"]) for p in data["pairs"]]
+    return [p for p in pairs if (split is None or p.split == split) and (objects is None or p.object in objects)]
+
+
+def categories(obj: str) -> dict[str, str]:
+    """{"a": category the first description needs, "b": the second's, "distractor": a clumsy failure}."""
+    return json.loads(PAIRS_FILE.read_text())["objects"][obj]
+
+
+def sim_narrations(obj: str, canonical_only: bool = False) -> dict[str, list[str]]:
+    """Every phrasing the simulator uses for each of the object's categories (the first is canonical)."""
+    import importlib
+
+    table = importlib.import_module(f"sim.tasks.{SIM_TASK[obj]}").NARRATIONS  # the simulated world's words
+    out = {}
+    for role, cat in categories(obj).items():
+        texts = [t.format(**FILL, r=RELEASE_CM.get(cat, 3)) for t in table[cat]]
+        out[role] = texts[:1] if canonical_only else texts
+    return out
+
+
+def evaluate(verifier, pairs: Sequence[Pair], candidates: dict[str, dict[str, list[str]]] | None = None,
+             max_combinations: int = 12) -> dict:
+    """Flip rate over pairs, by class and object. `candidates` maps object -> role -> narrations
+    (default: the simulator's phrasings); each pair is scored on up to `max_combinations` triples
+    (a, b, distractor) of them, and counts by the fraction of its triples that flip."""
+    candidates = candidates or {}
+    items, owners = [], []
+    for i, pair in enumerate(pairs):
+        cands = candidates.get(pair.object) or sim_narrations(pair.object)
+        triples = list(itertools.product(cands["a"], cands["b"], cands["distractor"]))[:max_combinations]
+        for t in triples:
+            items += [(pair.first, list(t)), (pair.second, list(t))]
+            owners.append(i)
+    scores = verifier.choose_many(items)
+    per_pair = defaultdict(list)
+    for n, i in enumerate(owners):
+        under_first, under_second = scores[2 * n], scores[2 * n + 1]
+        per_pair[i].append(float(int(under_first.argmax()) == 0 and int(under_second.argmax()) == 1))
+    flips = [sum(v) / len(v) for _, v in sorted(per_pair.items())]
+    report = {"pairs": len(pairs), "flip_rate": _mean(flips), "by_class": {}, "by_object": {}, "failures": []}
+    for key, attr in (("by_class", "cls"), ("by_object", "object")):
+        groups = defaultdict(list)
+        for pair, f in zip(pairs, flips, strict=True):
+            groups[getattr(pair, attr)].append(f)
+        report[key] = {g: {"pairs": len(v), "flip_rate": _mean(v)} for g, v in sorted(groups.items())}
+    report["failures"] = [{"first": p.first, "second": p.second, "flip_rate": round(f, 3)}
+                          for p, f in zip(pairs, flips, strict=True) if f < 1]
+    return report
+
+
+def _mean(xs: Sequence[float]) -> float:
+    return round(sum(xs) / len(xs), 4) if xs else float("nan")
+
+
+OBJECTS_OF_TASK = {"cup": ("cup",), "fork": ("fork", "fork_place")}  # a bundle's sim task -> pair objects
+
+
+def markdown(report: dict, title: str) -> str:
+    rows = [f"### {title}", "", "| pairs | class / object | flip rate |", "|---|---|---|"]
+    rows.append(f"| {report['pairs']} | all | {report['flip_rate']:.3f} |")
+    for key in ("by_class", "by_object"):
+        rows += [f"| {v['pairs']} | {g} | {v['flip_rate']:.3f} |" for g, v in report[key].items()]
+    rows += ["", "Pairs that do not always flip the right way:", ""]
+    rows += [f"- {f['flip_rate']:.2f}: \"{f['first']}\" / \"{f['second']}\"" for f in report["failures"]] or ["- none"]
+    return "\n".join(rows) + "\n"
+
+
+def run(args) -> dict:
+    """`forewarn eval sensitivity`: the bundle's verifier (or a trained cross-encoder directory) on the
+    held-out pairs of the bundle's objects, on the simulator's canonical narrations and on all its
+    phrasings."""
+    from models.bundle import Bundle
+    from models.verifiers.cross_encoder import CrossEncoder
+
+    if args.bundle:
+        bundle = Bundle.load(args.bundle, device=args.device)
+        verifier, task = bundle.verifier, bundle.manifest.get("training", {}).get("task")
+        objects = args.objects or OBJECTS_OF_TASK.get(task) or sorted({p.object for p in load_pairs()})
+    else:
+        verifier = CrossEncoder.load(args.cross_encoder, args.device or "cpu")
+        objects = args.objects or sorted({p.object for p in load_pairs()})
+    pairs = load_pairs(args.split, objects)
+    result = {"split": args.split, "objects": list(objects), "source": str(args.bundle or args.cross_encoder)}
+    for name, canonical in (("canonical", True), ("all_phrasings", False)):
+        cands = {obj: sim_narrations(obj, canonical) for obj in objects}
+        result[name] = evaluate(verifier, pairs, cands)
+        print(markdown(result[name], f"{result['source']}: {args.split} pairs, {name.replace('_', ' ')} narrations"))
+    result["markdown"] = "".join(markdown(result[n], f"{n.replace('_', ' ')} narrations")
+                                 for n in ("canonical", "all_phrasings"))
+    return result
