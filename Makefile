@@ -40,7 +40,7 @@ openapi: $(STAMP)
 	$(VENV)/bin/forewarn openapi > openapi.yaml
 
 bench: $(STAMP)
-	$(PY) bench/world_model.py
+	$(PY) -m bench.world_model
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -26,7 +26,7 @@ for task in $TASKS; do
     --verifier runs/verifier/verifier_adapter --minutes 12 --threads 2 --val-every 16 --out "bundles/$task"
   fw sim train-classifier --data "data/$task.hdf5" --world-model "runs/$task/world_model" \
     --spec "$(training_spec "$task")" --out "runs/$task/classifier" --epochs 40
-  .venv/bin/python bench/paper_tables.py --task "$task" --bundle "bundles/$task" \
+  .venv/bin/python -m bench.paper_tables --task "$task" --bundle "bundles/$task" \
     --classifier "runs/$task/classifier" --trials 20 --seed "$SEED"
 done
 

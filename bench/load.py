@@ -6,8 +6,8 @@ Every request carries its own X-Request-Id. The run checks that each request got
 counted exactly the requests that were sent; it reports p50/p99 per endpoint and the server's RSS at
 start and end. Prints a table and writes JSON to bench/results/load.json.
 
-    python bench/load.py                          # 16 clients, 60 s, a tiny random bundle
-    python bench/load.py --bundle bundles/cup --clients 16 --duration 60
+    python -m bench.load                          # 16 clients, 60 s, a tiny random bundle
+    python -m bench.load --bundle bundles/cup --clients 16 --duration 60
 """
 
 from __future__ import annotations
@@ -16,9 +16,6 @@ import argparse
 import json
 import os
 import re
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -28,105 +25,12 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import psutil
+from forewarn_client import codec
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path[:0] = [p for p in (str(REPO), str(REPO / "clients" / "python")) if p not in sys.path]
-
-from forewarn_client import codec  # noqa: E402
+from bench.harness import REPO, ServerProcess
 
 ANSWERS = (200, 429, 503)  # the only statuses a well-formed request may get under load
 MIX = (("steer", 8), ("narrate", 3), ("verify_text", 3), ("verify_plans", 2), ("info", 2), ("healthz", 2))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: on Linux, get SIGTERM when the parent dies, so that a test run killed
-    hard (timeout, Ctrl-C twice) leaves no server behind."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-class ServerProcess:
-    """`forewarn serve` as a child process with fixed ports, so that it can be killed (SIGKILL, no
-    goodbye) and started again on the same HTTP port and zenoh endpoint. Settings go in as FOREWARN_*
-    environment variables (`settings={"queue_size": 8}`)."""
-
-    def __init__(self, bundle: Path, *, server_id: str = "load", zenoh: bool = False, zenoh_mode: str = "peer",
-                 zenoh_connect: tuple[str, ...] = (), settings: dict | None = None, log_dir: Path | None = None):
-        self.bundle, self.server_id = Path(bundle), server_id
-        self.port, self.zenoh_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}" if zenoh and zenoh_mode != "client" else None
-        self.zenoh, self.zenoh_mode, self.zenoh_connect = zenoh, zenoh_mode, tuple(zenoh_connect)
-        self.settings = {"torch_threads": 1, **(settings or {})}
-        self.log_path = Path(log_dir or tempfile.mkdtemp(prefix="forewarn-serve-")) / f"{server_id}.log"
-        self.proc: subprocess.Popen | None = None
-
-    def command(self) -> list[str]:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
-               "--port", str(self.port), "--server-id", self.server_id, "--log-format", "text"]
-        if not self.zenoh:
-            return [*cmd, "--no-zenoh"]
-        cmd += ["--no-multicast", "--zenoh-mode", self.zenoh_mode]
-        cmd += ["--zenoh-listen", self.zenoh_endpoint] if self.zenoh_endpoint else []
-        for endpoint in self.zenoh_connect:
-            cmd += ["--zenoh-connect", endpoint]
-        return cmd
-
-    def start(self) -> ServerProcess:
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients" / "python")]),
-               "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-        env.update({f"FOREWARN_{k.upper()}": v if isinstance(v, str) else json.dumps(v)
-                    for k, v in self.settings.items()})
-        with open(self.log_path, "ab") as log:  # the child keeps its own copy of the descriptor
-            self.proc = subprocess.Popen(self.command(), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                         preexec_fn=_die_with_parent)
-        return self
-
-    def wait_ready(self, timeout_s: float = 180.0) -> ServerProcess:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.server_id} exited with {self.proc.returncode}:\n{self.log()[-3000:]}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise TimeoutError(f"{self.server_id} not ready in {timeout_s:g} s:\n{self.log()[-3000:]}")
-
-    def kill(self) -> None:
-        """SIGKILL: the process vanishes without closing its sockets or zenoh session politely."""
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-    def stop(self, timeout_s: float = 30.0) -> int | None:
-        """SIGTERM (graceful drain), then SIGKILL if it takes longer than timeout_s."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.proc.returncode
-
-    def rss_mb(self) -> float:
-        return psutil.Process(self.proc.pid).memory_info().rss / 2**20
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
 
 # ---------------------------------------------------------------- requests

@@ -6,7 +6,7 @@ Failure monitor: on the bundle's held-out test episodes, narrate the imagined la
 plan, judge it under each description, and compare with the spec's ground truth (accuracy, TPR, TNR).
 Writes bench/results/paper_tables_<task>.{json,md}.
 
-    python bench/paper_tables.py --task cup --bundle bundles/cup --classifier runs/cup/classifier --trials 20
+    python -m bench.paper_tables --task cup --bundle bundles/cup --classifier runs/cup/classifier --trials 20
 """
 
 from __future__ import annotations
@@ -14,43 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import httpx
-
+from bench.harness import ServerProcess
 from models.options import DEFAULT_K
 
 RESULTS = Path(__file__).parent / "results"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_service(bundle: Path, port: int, threads: int) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host",
-                             "127.0.0.1", "--port", str(port), "--no-zenoh", "--log-format", "text",
-                             "--log-level", "WARNING", "--torch-threads", str(threads)],
-                            env={**os.environ, "FOREWARN_MAX_PLANS": "256"})
-    deadline = time.time() + 300
-    while time.time() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"forewarn serve exited with {proc.returncode}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        time.sleep(1)
-    proc.kill()
-    raise RuntimeError("forewarn serve did not become ready in 300 s")
 
 
 def steering(task: str, specs, choosers: dict[str, str], trials: int, service_trials: int, seed: int,
@@ -163,21 +133,18 @@ def main() -> int:
     from sim.spec import shipped_specs
 
     specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
-    port = free_port()
-    service = start_service(args.bundle, port, args.torch_threads)
+    service = ServerProcess(args.bundle, server_id="paper-tables",
+                            settings={"max_plans": 256, "torch_threads": args.torch_threads}).start()
     try:
-        choosers = {"base policy": "base", "FOREWARN": f"http://127.0.0.1:{port}"}
+        service.wait_ready(300)
+        choosers = {"base policy": "base", "FOREWARN": service.url}
         if args.classifier:
             choosers["Classifier-Dyn-Latent"] = f"classifier:{args.classifier}"
         choosers["oracle"] = "oracle"
         steer_rows = steering(args.task, specs, choosers, args.trials, args.service_trials or args.trials, args.seed,
                               args.deadline_ms)
     finally:
-        service.terminate()
-        try:
-            service.wait(30)
-        except subprocess.TimeoutExpired:
-            service.kill()
+        service.stop()
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
     meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,

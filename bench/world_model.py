@@ -1,7 +1,7 @@
 """Serving rollout of the world model: encode one observation and imagine K plans of T steps in one
 batch, per preset. Prints a table of median / p95 and writes JSON to bench/results/.
 
-    python bench/world_model.py [--runs 20] [--presets small paper] [--ks 6 100]
+    python -m bench.world_model [--runs 20] [--presets small paper] [--ks 6 100]
 """
 
 from __future__ import annotations

@@ -11,12 +11,13 @@ import fcntl
 import hashlib
 import importlib.util
 import json
-import os
 import shutil
 import tempfile
 from pathlib import Path
 
 import torch
+
+from models.settings import ModelSettings
 
 DEFAULT_BACKBONE = "smollm2-135m-instruct"
 # built-in name -> (python package holding the GGUF, file name inside it)
@@ -27,8 +28,8 @@ class BackboneError(ValueError):
     """The backbone reference names nothing loadable."""
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("FOREWARN_CACHE", Path.home() / ".cache" / "forewarn")).expanduser()
+def cache_dir(cache: Path | None = None) -> Path:
+    return Path(cache or ModelSettings().cache).expanduser()
 
 
 def default_device() -> torch.device:
@@ -77,10 +78,11 @@ def convert_gguf(src: Path, out_dir: Path) -> None:
     tokenizer.save_pretrained(out_dir)
 
 
-def ensure_builtin(name: str = DEFAULT_BACKBONE) -> Path:
-    """The converted cache directory of a built-in backbone, converting it on first use."""
+def ensure_builtin(name: str = DEFAULT_BACKBONE, cache: Path | None = None) -> Path:
+    """The converted cache directory of a built-in backbone, converting it on first use (under
+    `cache`, default ModelSettings().cache)."""
     src = gguf_path(name)
-    root = cache_dir() / "backbones"
+    root = cache_dir(cache) / "backbones"
     root.mkdir(parents=True, exist_ok=True)
     final = root / name
     marker = final / "source.json"
@@ -103,11 +105,11 @@ def ensure_builtin(name: str = DEFAULT_BACKBONE) -> Path:
     return final
 
 
-def resolve_backbone(ref: str, base_dir: Path | None = None) -> Path:
+def resolve_backbone(ref: str, base_dir: Path | None = None, cache: Path | None = None) -> Path:
     """A backbone reference -> a local HF directory. `ref` is a built-in name or a directory path
     (relative paths are taken relative to `base_dir`, e.g. the bundle directory)."""
     if ref in BUILTIN_BACKBONES:
-        return ensure_builtin(ref)
+        return ensure_builtin(ref, cache)
     path = Path(ref).expanduser()
     if not path.is_absolute() and base_dir is not None:
         path = base_dir / path
@@ -118,11 +120,11 @@ def resolve_backbone(ref: str, base_dir: Path | None = None) -> Path:
 
 
 def load_backbone(ref: str = DEFAULT_BACKBONE, device: torch.device | str | None = None,
-                  base_dir: Path | None = None):
+                  base_dir: Path | None = None, cache: Path | None = None):
     """(model, tokenizer) for a backbone reference, in bf16 on CUDA and fp32 on CPU, in eval mode."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
-    path = resolve_backbone(ref, base_dir)
+    path = resolve_backbone(ref, base_dir, cache)
     device = torch.device(device) if device is not None else default_device()
     tokenizer = AutoTokenizer.from_pretrained(path)
     model = AutoModelForCausalLM.from_pretrained(path, dtype=default_dtype(device)).to(device).eval()

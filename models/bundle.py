@@ -214,10 +214,10 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: Mapping | None = None,
-             merge: bool = False) -> Bundle:
+             merge: bool = False, cache: Path | None = None) -> Bundle:
         """Load and check a bundle. `verifier` (JSON, as in bundle.json) overrides the manifest's
         (VerifierSpec.overridden); `merge` folds the narrator LoRA into the backbone (only when the
-        verifier does not need the unmodified backbone)."""
+        verifier does not need the unmodified backbone); `cache` holds converted built-in backbones."""
         path = Path(path)
         device = torch.device(device) if device is not None else default_device()
         manifest = cls.read_manifest(path)
@@ -232,7 +232,7 @@ class Bundle:
             raise BundleError(f"{path}: the world model's latent_dim is {wm_cfg.latent_dim} but the projector "
                               f"takes {in_dim}-dim latents; they were not trained together")
         world_model = WorldModel.from_files(path / wm_spec["weights"], path / wm_spec["config_file"], device)
-        model, tokenizer = load_backbone(lm_spec["backbone"], device, base_dir=path)
+        model, tokenizer = load_backbone(lm_spec["backbone"], device, base_dir=path, cache=cache)
         hidden = model.get_input_embeddings().embedding_dim
         if out_dim != hidden:
             raise BundleError(f"{path}: the projector writes {out_dim}-dim embeddings but the backbone "

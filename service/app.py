@@ -1,10 +1,13 @@
-"""The HTTP frontend (DESIGN §4): FastAPI over the engine, JSON or msgpack by content negotiation,
-RFC 7807 problems for every error, X-Request-Id on every response, optional bearer API key."""
+"""The HTTP frontend (docs/architecture.md): FastAPI over the engine, JSON or msgpack by content
+negotiation, RFC 7807 problems for every error, X-Request-Id on every response, optional bearer API key.
+
+Routes: `ops` (probes, metrics, info, stats, dashboard) and `model` (steer, narrate, verify). The API key,
+the engine and a model call's decoded body are FastAPI dependencies; the key and readiness checks are
+service.gates, which the zenoh bridge passes as well."""
 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import re
 import threading
@@ -12,10 +15,12 @@ import time
 import uuid
 from collections.abc import Callable
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import anyio
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, Response
@@ -25,7 +30,7 @@ from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from . import __version__, info
+from . import __version__, gates
 from .engine import Engine, Job
 from .errors import Problem, error_item
 from .logging_setup import request_context
@@ -41,7 +46,6 @@ from .schemas import (
     VerifyResponse,
 )
 from .settings import Settings
-from .spec import parse_request
 
 log = logging.getLogger("forewarn.http")
 STATIC = Path(__file__).parent / "static"
@@ -98,14 +102,51 @@ class RequestContext:
                                          time.perf_counter() - state["received"])
 
 
-def _check_auth(request: Request) -> None:
-    key = request.app.state.settings.api_key
-    if key is None:
-        return
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(token.strip().encode(), key.get_secret_value().encode()):
-        raise Problem(401, "unauthorized", "missing or wrong API key (Authorization: Bearer <key>)",
-                      headers={"WWW-Authenticate": 'Bearer realm="forewarn"'})
+# ---------------------------------------------------------------- dependencies
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_engine(request: Request) -> Engine:
+    return request.app.state.engine
+
+
+def require_api_key(request: Request) -> None:
+    gates.check_api_key(request.app.state.settings, request.headers.get("authorization", ""),
+                        "Authorization: Bearer <key>")
+
+
+@dataclass
+class ModelCall:
+    job: Job
+    content_type: str  # the request's, which the answer follows unless Accept says otherwise
+    large: bool  # decoded off the event loop; encoded off it too
+
+
+def model_call(endpoint: str) -> Callable:
+    """The dependency that turns `endpoint`'s request body into an engine job (415, 413, 408, 503, 422)."""
+
+    async def decode(request: Request) -> ModelCall:
+        settings, engine = get_settings(request), get_engine(request)
+        content_type = codec.media_type(request.headers.get("content-type")) or codec.JSON
+        if content_type not in (codec.JSON, codec.MSGPACK):
+            raise Problem(415, "unsupported-media-type", f"Content-Type {content_type!r}; send application/json "
+                          "or application/msgpack", [error_item(["header", "content-type"], "unsupported")])
+        body = await _read_body(request, settings.max_body_bytes, settings.read_timeout_s)
+        gates.require_ready(engine)
+        state = request.state
+        args = (engine, settings, endpoint, body, content_type)
+        ids = {"transport": "http", "received": state.received, "default_id": state.request_id,
+               "given_id": state.request_id if state.request_id_given else None}
+        large = len(body) > OFFLOAD_BYTES
+        job = (await anyio.to_thread.run_sync(lambda: gates.admit(*args, **ids)) if large
+               else gates.admit(*args, **ids))
+        state.request_id = job.request_id
+        return ModelCall(job, content_type, large)
+
+    return decode
 
 
 def _response_type(request: Request, request_type: str) -> str:
@@ -146,33 +187,11 @@ async def _read_body(request: Request, limit: int, timeout_s: float) -> bytes:
     return b"".join(chunks)
 
 
-def _require_ready(engine: Engine) -> None:
-    refusal = engine.unavailable()
-    if refusal is not None:
-        raise refusal
-
-
-async def _model_call(request: Request, endpoint: str) -> Response:
-    settings, engine = request.app.state.settings, request.app.state.engine
-    _check_auth(request)
-    content_type = codec.media_type(request.headers.get("content-type")) or codec.JSON
-    if content_type not in (codec.JSON, codec.MSGPACK):
-        raise Problem(415, "unsupported-media-type", f"Content-Type {content_type!r}; send application/json "
-                      "or application/msgpack", [error_item(["header", "content-type"], "unsupported")])
-    body = await _read_body(request, settings.max_body_bytes, settings.read_timeout_s)
-    _require_ready(engine)
-    args = (endpoint, body, content_type, engine.spec, settings)
-    req = (await anyio.to_thread.run_sync(parse_request, *args) if len(body) > OFFLOAD_BYTES
-           else parse_request(*args))
-    state = request.state
-    if req.request_id and not state.request_id_given:
-        state.request_id = req.request_id
-    job = Job(endpoint, req, state.request_id, req.deadline_ms or settings.default_deadline_ms, "http",
-              received=state.received)
-    result = await engine.run(job)
-    if len(body) > OFFLOAD_BYTES:
-        return await anyio.to_thread.run_sync(_encoded, result, request, content_type)
-    return _encoded(result, request, content_type)
+async def _answer(request: Request, engine: Engine, call: ModelCall) -> Response:
+    result = await engine.run(call.job)
+    if call.large:
+        return await anyio.to_thread.run_sync(_encoded, result, request, call.content_type)
+    return _encoded(result, request, call.content_type)
 
 
 AUTH_DOC = {"security": [{"bearer": []}, {}]}  # the key is needed only when the server has one
@@ -218,6 +237,77 @@ def build_openapi(app: FastAPI) -> dict:
     return schema
 
 
+EngineDep = Annotated[Engine, Depends(get_engine)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+AUTH = [Depends(require_api_key)]
+
+ops = APIRouter()  # probes and /metrics stay open for orchestrators and Prometheus
+
+
+@ops.get("/healthz", summary="liveness: the process answers")
+async def healthz():
+    return {"status": "ok"}
+
+
+@ops.get("/readyz", summary="readiness: 200 once the bundle is loaded and warmed up",
+         responses={503: {"description": "loading, failed or shutting down"}})
+async def readyz(request: Request, engine: EngineDep, settings: SettingsDep):
+    bridge = request.app.state.bridge
+    zenoh_state = bridge.status() if bridge is not None else {"state": "off" if not settings.zenoh else "idle"}
+    p = engine.unavailable()
+    if p is None:
+        return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
+    doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
+    return Response(codec.encode_json(doc), status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
+
+
+@ops.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(engine: EngineDep):
+    return Response(engine.metrics.prometheus(), media_type=CONTENT_TYPE_LATEST)
+
+
+@ops.get("/info", summary="bundle, observation and action spec, limits, versions",
+         responses=_responses(None, 401, 503), openapi_extra=AUTH_DOC)
+async def get_info(request: Request, engine: EngineDep, settings: SettingsDep):
+    return _encoded(gates.info(engine, settings, request.app.state.bridge, request.headers.get("authorization", ""),
+                               "Authorization: Bearer <key>"), request)
+
+
+@ops.get("/stats", summary="recent latencies per stage, queue, batches, latest steer decisions (JSON)",
+         responses=_responses(None, 401), openapi_extra=AUTH_DOC, dependencies=AUTH)
+async def stats(engine: EngineDep):
+    return Response(codec.encode_json(engine.metrics.snapshot()), media_type=codec.JSON)
+
+
+@ops.get("/dashboard", summary="live latency page", response_class=HTMLResponse)
+async def dashboard():
+    return HTMLResponse((STATIC / "dashboard.html").read_text())
+
+
+model = APIRouter(dependencies=AUTH)
+
+
+@model.post("/steer", summary="N plans -> K modes, imagined, narrated, chosen and judged",
+            openapi_extra=_body_doc(SteerRequest, "task, observation and N plans"),
+            responses=_responses(SteerResponse, *MODEL_ERRORS))
+async def steer(request: Request, engine: EngineDep, call: Annotated[ModelCall, Depends(model_call("steer"))]):
+    return await _answer(request, engine, call)
+
+
+@model.post("/narrate", summary="observation + M plans -> M narrations",
+            openapi_extra=_body_doc(NarrateRequest, "observation and M plans"),
+            responses=_responses(NarrateResponse, *MODEL_ERRORS))
+async def narrate(request: Request, engine: EngineDep, call: Annotated[ModelCall, Depends(model_call("narrate"))]):
+    return await _answer(request, engine, call)
+
+
+@model.post("/verify", summary="task + (observation + plans, or narrations) -> per plan ok, p_success",
+            openapi_extra=_body_doc(VerifyRequest, "task and either observation + plans or narrations"),
+            responses=_responses(VerifyResponse, *MODEL_ERRORS))
+async def verify(request: Request, engine: EngineDep, call: Annotated[ModelCall, Depends(model_call("verify"))]):
+    return await _answer(request, engine, call)
+
+
 def create_app(settings: Settings | None = None, bundle=None, engine: Engine | None = None,
                bridge_factory: Callable | None = None) -> FastAPI:
     """The HTTP app. Its lifespan loads settings.bundle (or uses `bundle`, already loaded) in a
@@ -243,7 +333,7 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
             if loaded is None:
                 from models.bundle import Bundle
 
-                loaded = Bundle.load(settings.bundle, device=settings.device)
+                loaded = Bundle.load(settings.bundle, device=settings.device, cache=settings.cache)
             engine.start(loaded)
         except Exception as e:
             if engine.state != "failed":
@@ -258,7 +348,9 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
             app.state.bridge = (bridge_factory or ZenohBridge)(engine, settings)
             app.state.bridge.start()
 
+    # the routers' routes as the app's own (include_router would nest them, and app.routes lists paths)
     app = FastAPI(title="FOREWARN steering service", version=__version__, lifespan=lifespan,
+                  routes=[*ops.routes, *model.routes],
                   description="Run-time policy steering: aggregate plans, imagine them with a world model, "
                               "narrate them with a latent-aligned LM, choose and judge.")
     app.state.settings, app.state.engine, app.state.bridge, app.state.on_fatal = settings, engine, None, None
@@ -280,59 +372,5 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
     async def _validation(request: Request, exc: RequestValidationError):
         errors = [error_item(err["loc"], err["msg"]) for err in exc.errors()]
         return problem_response(Problem(422, "validation-error", "invalid request", errors), request)
-
-    @app.get("/healthz", summary="liveness: the process answers")
-    async def healthz():
-        return {"status": "ok"}
-
-    @app.get("/readyz", summary="readiness: 200 once the bundle is loaded and warmed up",
-             responses={503: {"description": "loading, failed or shutting down"}})
-    async def readyz(request: Request):
-        bridge = request.app.state.bridge
-        zenoh_state = bridge.status() if bridge is not None else {"state": "off" if not settings.zenoh else "idle"}
-        p = engine.unavailable()
-        if p is None:
-            return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
-        doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
-        return Response(codec.encode_json(doc), status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
-
-    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
-    async def metrics():
-        return Response(engine.metrics.prometheus(), media_type=CONTENT_TYPE_LATEST)
-
-    @app.get("/info", summary="bundle, observation and action spec, limits, versions",
-             responses=_responses(None, 401, 503), openapi_extra=AUTH_DOC)
-    async def get_info(request: Request):
-        _check_auth(request)
-        _require_ready(engine)
-        return _encoded(info.service_info(engine, settings, request.app.state.bridge), request)
-
-    @app.get("/stats", summary="recent latencies per stage, queue, batches, latest steer decisions (JSON)",
-             responses=_responses(None, 401), openapi_extra=AUTH_DOC)
-    async def stats(request: Request):
-        _check_auth(request)
-        return Response(codec.encode_json(engine.metrics.snapshot()), media_type=codec.JSON)
-
-    @app.get("/dashboard", summary="live latency page", response_class=HTMLResponse)
-    async def dashboard():
-        return HTMLResponse((STATIC / "dashboard.html").read_text())
-
-    @app.post("/steer", summary="N plans -> K modes, imagined, narrated, chosen and judged",
-              openapi_extra=_body_doc(SteerRequest, "task, observation and N plans"),
-              responses=_responses(SteerResponse, *MODEL_ERRORS))
-    async def steer(request: Request):
-        return await _model_call(request, "steer")
-
-    @app.post("/narrate", summary="observation + M plans -> M narrations",
-              openapi_extra=_body_doc(NarrateRequest, "observation and M plans"),
-              responses=_responses(NarrateResponse, *MODEL_ERRORS))
-    async def narrate(request: Request):
-        return await _model_call(request, "narrate")
-
-    @app.post("/verify", summary="task + (observation + plans, or narrations) -> per plan ok, p_success",
-              openapi_extra=_body_doc(VerifyRequest, "task and either observation + plans or narrations"),
-              responses=_responses(VerifyResponse, *MODEL_ERRORS))
-    async def verify(request: Request):
-        return await _model_call(request, "verify")
 
     return app

@@ -1,4 +1,5 @@
-"""`forewarn serve`: serve a bundle over HTTP (uvicorn) and zenoh. Flags override FOREWARN_* settings.
+"""`forewarn serve`: serve a bundle over HTTP (uvicorn) and zenoh. Its flags are made from Settings
+(one per setting, the API key excepted) and override the FOREWARN_* environment variables.
 
 On SIGINT/SIGTERM the engine stops taking work first (new requests and /readyz get 503), uvicorn then
 waits for in-flight requests, and the engine drains its queue before the process exits."""
@@ -8,34 +9,46 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
+import types
+import typing
 
 log = logging.getLogger("forewarn.serve")
 
-# flag -> settings field, for the flags that map one to one
-_FIELDS = ("bundle", "device", "host", "port", "zenoh_mode", "zenoh_listen", "zenoh_connect", "zenoh_prefix",
-           "server_id", "batch_window_ms", "max_batch", "queue_size", "torch_threads", "default_k")
+# a secret on a command line is visible to every user of the machine: environment only
+NOT_A_FLAG = {"api_key"}
+ALIASES = {"zenoh_multicast_scouting": "--no-multicast"}  # a short "off" flag kept beside the generated pair
+
+
+def _flag_type(annotation):
+    """The argparse conversion of a settings field's type: X of `X | None`, the items of a list."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (list, typing.Union, types.UnionType) and args:
+        return _flag_type(args[0])
+    return annotation
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bundle", type=Path, help="bundle directory (default: bundles/cup in the repo)")
-    parser.add_argument("--device", help="torch device: cpu, cuda, cuda:1 (default: cuda if present)")
-    parser.add_argument("--host", help="HTTP address (default 0.0.0.0)")
-    parser.add_argument("--port", type=int, help="HTTP port (default 8000)")
-    parser.add_argument("--no-zenoh", action="store_true", help="serve HTTP only")
-    parser.add_argument("--zenoh-mode", choices=("peer", "client", "router"))
-    parser.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)")
-    parser.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint (router or peer) to connect to, repeatable")
-    parser.add_argument("--no-multicast", action="store_true", help="turn zenoh multicast scouting off")
-    parser.add_argument("--zenoh-prefix", help="key-expression prefix (default forewarn)")
-    parser.add_argument("--server-id", help="this replica's id in zenoh keys (default: host name + random)")
-    parser.add_argument("--batch-window-ms", type=float)
-    parser.add_argument("--max-batch", type=int)
-    parser.add_argument("--queue-size", type=int)
-    parser.add_argument("--default-k", type=int)
-    parser.add_argument("--torch-threads", type=int)
+    """One flag per setting, from Settings itself: its type, choices, description and default."""
+    from .settings import Settings
+
+    for name, field in Settings.model_fields.items():
+        if name in NOT_A_FLAG:
+            continue
+        kind = _flag_type(field.annotation)
+        flag = "--" + name.replace("_", "-")
+        default = "computed" if field.default_factory is not None else field.default
+        help_text = f"{field.description or name.replace('_', ' ')} (FOREWARN_{name.upper()}; default {default})"
+        if kind is bool:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, help=help_text)
+            if name in ALIASES:
+                parser.add_argument(ALIASES[name], dest=name, action="store_false", help=f"same as --no-{flag[2:]}")
+        elif typing.get_origin(kind) is typing.Literal:
+            parser.add_argument(flag, dest=name, choices=typing.get_args(kind), help=help_text)
+        elif typing.get_origin(field.annotation) is list:
+            parser.add_argument(flag, dest=name, type=kind, action="append", metavar="ENDPOINT",
+                                help=help_text + "; repeatable")
+        else:
+            parser.add_argument(flag, dest=name, type=kind, help=help_text)
     parser.add_argument("--log-level", default="INFO")
     parser.add_argument("--log-format", choices=("json", "text"), default="json")
 
@@ -87,11 +100,7 @@ def run(args: argparse.Namespace) -> int:
     from .logging_setup import configure
     from .settings import Settings
 
-    overrides = {f: getattr(args, f) for f in _FIELDS if getattr(args, f, None) is not None}
-    if args.no_zenoh:
-        overrides["zenoh"] = False
-    if args.no_multicast:
-        overrides["zenoh_multicast_scouting"] = False
+    overrides = {f: getattr(args, f) for f in Settings.model_fields if getattr(args, f, None) is not None}
     try:
         settings = Settings(**overrides)
     except ValidationError as e:

@@ -10,9 +10,10 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from models.options import DEFAULT_K, DEFAULT_OPTIONS, SteerOptions
+from models.settings import ModelSettings
 from models.verifiers import CALIBRATIONS, MAX_OPTIONS
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +25,9 @@ def default_server_id() -> str:
     return f"{host}-{uuid.uuid4().hex[:6]}"
 
 
-class Settings(BaseSettings):
+class Settings(ModelSettings):
+    """Every FOREWARN_* variable the service reads (the backbone cache is ModelSettings')."""
+
     model_config = SettingsConfigDict(env_prefix="FOREWARN_", extra="ignore")
 
     # model

@@ -1,4 +1,4 @@
-"""The zenoh frontend (DESIGN §6), over the same engine as HTTP.
+"""The zenoh frontend (docs/architecture.md), over the same engine and the same gates as HTTP.
 
   P/<server_id>/{steer,narrate,verify,info}  and  P/any/{...}   queryables; msgpack in and out (JSON
                                               when the query's encoding says so); reply_err carries the
@@ -18,7 +18,6 @@ small thread pool when the engine's future completes.
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import logging
 import threading
@@ -29,15 +28,15 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import zenoh
 from forewarn_client import codec
 
+from . import gates
 from .engine import Engine, Job
-from .errors import NotReady, Problem, error_item
-from .info import service_info
+from .errors import Problem, error_item
 from .settings import Settings
-from .spec import parse_request
 
 log = logging.getLogger("forewarn.zenoh")
 MODEL_ENDPOINTS = ("steer", "narrate", "verify")
 PROBLEM_ENCODING = zenoh.Encoding(codec.PROBLEM_JSON)
+KEY_HINT = "attachment 'Bearer <key>'"
 
 
 def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool) -> zenoh.Config:
@@ -134,26 +133,19 @@ class ZenohBridge:
         return doc
 
     # ------------------------------------------------------------ shared decoding
-    def _authorised(self, attachment) -> bool:
-        key = self.settings.api_key
-        if key is None:
-            return True
-        given = attachment.to_bytes() if attachment is not None else b""
-        return hmac.compare_digest(given, f"Bearer {key.get_secret_value()}".encode())
+    @staticmethod
+    def _credentials(attachment) -> str:
+        # bytes as they came (surrogateescape): check_api_key encodes them back unchanged
+        return attachment.to_bytes().decode("utf-8", "surrogateescape") if attachment is not None else ""
 
     def _job(self, endpoint: str, payload: bytes, content_type: str, attachment, received: float) -> Job:
-        if not self._authorised(attachment):
-            raise Problem(401, "unauthorized", "missing or wrong API key (attachment 'Bearer <key>')")
-        engine = self.engine
-        if engine.spec is None:  # loading or failed; once loaded, submit answers 503 while shutting down
-            raise engine.unavailable() or NotReady(self.settings.retry_after_s)
+        gates.check_api_key(self.settings, self._credentials(attachment), KEY_HINT)
+        gates.require_ready(self.engine)
         if not payload:
             raise Problem(422, "validation-error", "empty payload; send a msgpack request",
                           [error_item(["body"], "empty")])
-        req = parse_request(endpoint, payload, content_type, engine.spec, self.settings)
-        request_id = req.request_id or uuid.uuid4().hex
-        return Job(endpoint, req, request_id, req.deadline_ms or self.settings.default_deadline_ms, "zenoh",
-                   received=received)
+        return gates.admit(self.engine, self.settings, endpoint, payload, content_type, transport="zenoh",
+                           received=received, given_id=None, default_id=uuid.uuid4().hex)
 
     @staticmethod
     def _content_type(encoding) -> str:
@@ -167,13 +159,8 @@ class ZenohBridge:
         content_type = self._content_type(query.encoding)
         try:
             if endpoint == "info":
-                if not self._authorised(query.attachment):
-                    raise Problem(401, "unauthorized", "missing or wrong API key (attachment 'Bearer <key>')")
-                refusal = self.engine.unavailable()
-                if refusal is not None:
-                    raise refusal
-                self._reply(query, key, endpoint, received, service_info(self.engine, self.settings, self),
-                            content_type)
+                doc = gates.info(self.engine, self.settings, self, self._credentials(query.attachment), KEY_HINT)
+                self._reply(query, key, endpoint, received, doc, content_type)
                 return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             job = self._job(endpoint, payload, content_type, query.attachment, received)

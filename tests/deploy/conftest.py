@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+
+from bench.harness import ThreadServer, free_port
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 REPO = Path(__file__).resolve().parents[2]
@@ -22,42 +21,21 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-dev-shm-usage", "--window-size=1440,1900")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class LiveService:
     """uvicorn serving service.app.create_app(settings) on settings.port in a thread; `client` talks to it
     over real HTTP."""
 
     def __init__(self, settings):
-        import uvicorn
-
         from service.app import create_app
 
         self.settings, self.port = settings, settings.port
-        self.url = f"http://127.0.0.1:{self.port}"
         self.app = create_app(settings)
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, name="uvicorn-deploy-tests", daemon=True)
-        self.thread.start()
+        self.server = ThreadServer(self.app, settings.port)
+        self.url = self.server.url
         auth = {"Authorization": f"Bearer {settings.api_key.get_secret_value()}"} if settings.api_key else {}
         self.client = httpx.Client(base_url=self.url, timeout=60, headers=auth)
-        self._wait_ready(120)
+        self.server.start(120)
         self.info = self.client.get("/info").json()
-
-    def _wait_ready(self, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                if self.client.get("/readyz").status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        raise TimeoutError(f"the service at {self.url} did not turn ready in {timeout} s")
 
     def steer_body(self, task: str, n: int = 12, k: int = 3, seed: int = 0) -> dict:
         obs, horizon, act = self.info["observation"], self.info["action"]["horizon"], self.info["action"]["dim"]
@@ -69,8 +47,7 @@ class LiveService:
 
     def close(self) -> None:
         self.client.close()
-        self.server.should_exit = True
-        self.thread.join(30)
+        self.server.stop()
 
 
 @pytest.fixture(scope="session")

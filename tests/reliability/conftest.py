@@ -9,17 +9,16 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-sys.path[:0] = [p for p in (str(REPO), str(REPO / "clients" / "python")) if p not in sys.path]
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+from bench.harness import ServerProcess, free_port
+from bench.load import request_bodies
 
-from bench.load import ServerProcess, free_port, request_bodies  # noqa: E402
+REPO = Path(__file__).resolve().parents[2]
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 API_KEY = "rel-key-0123456789"
 AUTH = {"Authorization": f"Bearer {API_KEY}"}

@@ -1,4 +1,4 @@
-"""The CI variant of bench/load.py: 16 concurrent clients for 10 s over mixed endpoints and both
+"""The CI variant of bench.load: 16 concurrent clients for 10 s over mixed endpoints and both
 encodings against the main server (a queue of 8, batches of 4, so that overload is answered too)."""
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from forewarn_client import Client, codec
 
-from bench.load import ServerProcess, free_port
+from bench.harness import ServerProcess, free_port
 from tests.reliability.conftest import API_KEY, AUTH, REPO
 
 pytestmark = pytest.mark.timeout(120)
@@ -75,11 +75,14 @@ def _key_comparisons(path: Path) -> tuple[list[str], int]:
     return naive, digests
 
 
-@pytest.mark.parametrize("module", ["service/app.py", "service/zenoh_bridge.py"])
+@pytest.mark.parametrize("module", ["service/app.py", "service/zenoh_bridge.py", "service/gates.py"])
 def test_the_key_is_compared_in_constant_time(module):
     naive, digests = _key_comparisons(REPO / module)
     assert not naive, naive
-    assert digests >= 1, f"{module}: no hmac.compare_digest against the configured key"
+    if module == "service/gates.py":  # the one check both transports call
+        assert digests >= 1, f"{module}: no hmac.compare_digest against the configured key"
+    else:
+        assert "gates.check_api_key(" in (REPO / module).read_text(), f"{module} does not check the key via gates"
 
 
 # ---------------------------------------------------------------- bundle integrity

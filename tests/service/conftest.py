@@ -5,54 +5,14 @@ tcp/127.0.0.1 endpoints on free ports."""
 from __future__ import annotations
 
 import os
-import socket
-import threading
-import time
 
-import httpx
 import numpy as np
 import pytest
 import torch
-import uvicorn
+
+from bench.harness import ThreadServer, free_port
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class LiveServer:
-    """uvicorn serving `app` on a free loopback port, in a thread of this process."""
-
-    def __init__(self, app):
-        self.app = app
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    @property
-    def engine(self):
-        return self.app.state.engine
-
-    def start(self, timeout_s: float = 60.0, probe: str = "/readyz") -> LiveServer:
-        self.thread.start()
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            try:
-                if httpx.get(f"{self.url}{probe}", timeout=2).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.05)
-        raise RuntimeError(f"server on {self.url}: {probe} not 200: {self.engine.state} {self.engine.error}")
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
 
 
 @pytest.fixture(scope="session")
@@ -75,11 +35,11 @@ def service_settings(**overrides):
 
 @pytest.fixture(scope="session")
 def serve_app():
-    """serve_app(app, probe="/readyz") -> a started LiveServer; all are stopped at session end."""
+    """serve_app(app, probe="/readyz") -> a started ThreadServer; all are stopped at session end."""
     started = []
 
-    def start(app, probe: str = "/readyz") -> LiveServer:
-        server = LiveServer(app).start(probe=probe)
+    def start(app, probe: str = "/readyz") -> ThreadServer:
+        server = ThreadServer(app).start(probe=probe)
         started.append(server)
         return server
 

@@ -16,6 +16,8 @@ import httpx
 import pytest
 from forewarn_client import codec
 
+from bench.harness import wait_ready
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -76,14 +78,7 @@ def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free
          "--server-id", "proc-1"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 90
-        while time.monotonic() < end:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                assert proc.poll() is None, proc.communicate()[1][-2000:]
-            time.sleep(0.1)
+        wait_ready(url, 90, lambda: None if proc.poll() is None else proc.communicate()[1][-2000:])
         info = httpx.get(f"{url}/info").json()
         assert info["server_id"] == "proc-1" and info["zenoh"]["state"] == "open"
         synth = __import__("forewarn_client.cli", fromlist=["synth_requests"]).synth_requests(info, 1, 24, "t", 0)

@@ -2,31 +2,18 @@
 serve` on loopback), over HTTP and over zenoh."""
 
 import json
-import os
-import socket
-import subprocess
-import sys
-import time
-from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
+from bench.harness import ServerProcess
 from service.cli import main as forewarn
 from sim.closed_loop import ServiceChooser, make_chooser
 from sim.policy import BasePolicy
 from sim.spec import load_spec
 from sim.tasks.cup import NARRATIONS
 
-REPO = Path(__file__).resolve().parents[2]
 CUP_CATEGORIES = set(NARRATIONS)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -34,29 +21,12 @@ def service(tmp_path_factory):
     from models.bundle import make_tiny_bundle
 
     bundle = make_tiny_bundle(tmp_path_factory.mktemp("sim_bundle") / "tiny")
-    http_port, zenoh_port = free_port(), free_port()
-    env = {**os.environ, "HF_HUB_OFFLINE": "1",
-           "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients/python"), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host", "127.0.0.1",
-         "--port", str(http_port), "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-multicast",
-         "--torch-threads", "1", "--log-level", "WARNING"], cwd=REPO, env=env)
-    url = f"http://127.0.0.1:{http_port}"
+    server = ServerProcess(bundle, server_id="sim", zenoh=True).start()
     try:
-        deadline = time.monotonic() + 180
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, f"forewarn serve exited with {proc.returncode}"
-            assert time.monotonic() < deadline, "forewarn serve did not become ready"
-            time.sleep(0.2)
-        yield {"http": url, "zenoh": f"zenoh:tcp/127.0.0.1:{zenoh_port}", "bundle": bundle}
+        server.wait_ready(180)
+        yield {"http": server.url, "zenoh": f"zenoh:{server.zenoh_endpoint}", "bundle": bundle}
     finally:
-        proc.terminate()
-        proc.wait(30)
+        server.stop()
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])

@@ -8,7 +8,7 @@ import json
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import httpx
 import numpy as np
@@ -16,6 +16,7 @@ import numpy as np
 from . import codec
 
 RETRYABLE = (429, 503)
+NO_PUBSUB = "pub/sub needs a zenoh client (Client.zenoh(...))"
 
 
 class ServerError(Exception):
@@ -107,6 +108,149 @@ class _ZenohTarget:
         pass
 
 
+class Transport(Protocol):
+    """Where a Client's calls go: the servers in the order to try them, and zenoh's pub/sub."""
+
+    kind: str  # "http" or "zenoh"
+
+    def candidates(self) -> list:
+        """Targets with call(endpoint, body, timeout_s), the preferred one first."""
+
+    def fail_over(self) -> None:
+        """Prefer the next server from now on."""
+
+    def live_servers(self) -> list[str]: ...
+
+    def health(self, timeout_s: float) -> dict: ...
+
+    def publish(self, key: str, body: dict) -> None: ...
+
+    def subscribe(self, key: str, handle: Callable): ...
+
+    def close(self) -> None: ...
+
+
+class HttpTransport:
+    """A list of server URLs; the preferred one first, failing over in turn."""
+
+    kind = "http"
+
+    def __init__(self, urls: Sequence[str], api_key: str | None, timeout_s: float, encoding: str):
+        if not urls:
+            raise ValueError("servers: give at least one URL")
+        self._targets = [_HttpTarget(u, api_key, timeout_s, encoding) for u in urls]
+        self._preferred = 0
+
+    def candidates(self) -> list[_HttpTarget]:
+        return self._targets[self._preferred:] + self._targets[:self._preferred]
+
+    def fail_over(self) -> None:
+        self._preferred = (self._preferred + 1) % len(self._targets)
+
+    def live_servers(self) -> list[str]:
+        return [t.name for t in self._targets]
+
+    def health(self, timeout_s: float) -> dict:
+        """Liveness and readiness of the preferred server."""
+        target = self.candidates()[0]
+        try:
+            target.call("healthz", None, timeout_s)
+        except (ServerError, TransportError) as e:
+            return {"server": target.name, "live": False, "ready": False, "error": str(e)}
+        try:
+            ready = target.call("readyz", None, timeout_s)
+            return {"server": target.name, "live": True, "ready": True, "status": ready}
+        except ServerError as e:
+            return {"server": target.name, "live": True, "ready": False, "status": e.problem}
+        except TransportError as e:
+            return {"server": target.name, "live": False, "ready": False, "error": str(e)}
+
+    def publish(self, key: str, body: dict) -> None:
+        raise RuntimeError(NO_PUBSUB)
+
+    def subscribe(self, key: str, handle: Callable):
+        raise RuntimeError(NO_PUBSUB)
+
+    def close(self) -> None:
+        for t in self._targets:
+            t.close()
+
+
+class ZenohTransport:
+    """A zenoh session: the servers its liveliness tokens announce (or one server id, or P/any)."""
+
+    kind = "zenoh"
+
+    def __init__(self, session, own_session: bool, prefix: str, server_id: str | None, api_key: str | None):
+        self.session, self._own_session = session, own_session
+        self.prefix, self.server_id, self.api_key = prefix.strip("/"), server_id, api_key
+        self._preferred = 0
+        self._live: set[str] = set()
+        self._live_lock = threading.Lock()
+        self._declared: list = []
+        if server_id is None:
+            self._declared.append(session.liveliness().declare_subscriber(
+                f"{self.prefix}/servers/*", self._on_liveliness, history=True))
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        server = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._live_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(server)
+            else:
+                self._live.discard(server)
+
+    def live_servers(self) -> list[str]:
+        with self._live_lock:
+            return sorted(self._live)
+
+    def candidates(self) -> list[_ZenohTarget]:
+        if self.server_id is not None:
+            return [_ZenohTarget(self.session, self.prefix, self.server_id, self.api_key)]
+        live = self.live_servers()
+        if not live:
+            return [_ZenohTarget(self.session, self.prefix, "any", self.api_key)]
+        start = self._preferred % len(live)
+        return [_ZenohTarget(self.session, self.prefix, s, self.api_key) for s in live[start:] + live[:start]]
+
+    def fail_over(self) -> None:
+        self._preferred += 1
+
+    def health(self, timeout_s: float) -> dict:
+        """The live servers, and whether one of them answers `info` (it declares its queryables only
+        once ready)."""
+        live = self.live_servers()
+        try:
+            self.candidates()[0].call("info", None, timeout_s)
+            return {"servers": live, "live": bool(live), "ready": True}
+        except (ServerError, TransportError) as e:
+            return {"servers": live, "live": bool(live), "ready": False, "error": str(e)}
+
+    def publish(self, key: str, body: dict) -> None:
+        import zenoh
+
+        self.session.put(f"{self.prefix}/{key}", codec.encode_msgpack(body), encoding=zenoh.Encoding(codec.MSGPACK),
+                         attachment=f"Bearer {self.api_key}".encode() if self.api_key else None)
+
+    def subscribe(self, key: str, handle: Callable):
+        sub = self.session.declare_subscriber(f"{self.prefix}/{key}", handle)
+        self._declared.append(sub)
+        return sub
+
+    def close(self) -> None:
+        for entity in self._declared:
+            try:
+                entity.undeclare()
+            except Exception:  # session already closed
+                pass
+        self._declared.clear()
+        if self._own_session and self.session is not None:
+            self.session.close()
+            self.session = None
+
+
 def _as_observation(observation: dict) -> dict:
     images = {cam: np.asarray(img, dtype=np.uint8) for cam, img in observation["images"].items()}
     return {"images": images, "proprio": np.asarray(observation["proprio"], dtype=np.float32)}
@@ -120,30 +264,17 @@ class Client:
     """Client("http://robot-server:8000") or Client(["http://a:8000", "http://b:8000"]) for HTTP;
     Client.zenoh(connect=["tcp/host:7447"]) for zenoh. Every method answers the service's response
     document as a dict (arrays as numpy with msgpack, lists with JSON) or raises ServerError /
-    TransportError once the retries are spent."""
+    TransportError once the retries are spent. The transport knows the servers; the client retries
+    and fails over between them."""
 
     def __init__(self, servers: str | Sequence[str] = "http://127.0.0.1:8000", *, api_key: str | None = None,
                  timeout_s: float = 30.0, retries: int = 3, encoding: str = "msgpack", backoff_s: float = 0.1,
-                 max_wait_s: float = 5.0):
+                 max_wait_s: float = 5.0, transport: Transport | None = None):
         if encoding not in ("msgpack", "json"):
             raise ValueError("encoding must be 'msgpack' or 'json'")
         urls = [servers] if isinstance(servers, str) else list(servers)
-        if not urls:
-            raise ValueError("servers: give at least one URL")
-        self._setup("http", api_key, timeout_s, retries, backoff_s, max_wait_s)
-        self._targets = [_HttpTarget(u, api_key, timeout_s, encoding) for u in urls]
-
-    def _setup(self, transport: str, api_key: str | None, timeout_s: float, retries: int, backoff_s: float,
-               max_wait_s: float, prefix: str = "forewarn", server_id: str | None = None, session=None) -> None:
-        self.transport, self.api_key = transport, api_key
+        self.transport = transport or HttpTransport(urls, api_key, timeout_s, encoding)
         self.timeout_s, self.retries, self.backoff_s, self.max_wait_s = timeout_s, retries, backoff_s, max_wait_s
-        self._targets: list = []
-        self._preferred = 0
-        self._session, self._own_session = session, False
-        self._live: set[str] = set()
-        self._live_lock = threading.Lock()
-        self._declared: list = []
-        self._prefix, self._server_id = prefix.strip("/"), server_id
         self.counters = {"requests": 0, "retries": 0, "failovers": 0}  # what request() had to do
         self._count_lock = threading.Lock()
 
@@ -161,10 +292,8 @@ class Client:
         Multicast scouting defaults to on only when no endpoint to connect to is given."""
         import zenoh
 
-        self = cls.__new__(cls)
-        self._setup("zenoh", api_key, timeout_s, retries, backoff_s, max_wait_s, prefix, server_id, session)
-        self._own_session = session is None
-        if session is None:
+        own = session is None
+        if own:
             cfg = zenoh.Config()
             cfg.insert_json5("mode", json.dumps(mode))
             scouting = (not connect) if multicast_scouting is None else multicast_scouting
@@ -173,29 +302,14 @@ class Client:
                 cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
             if listen:
                 cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-            self._session = zenoh.open(cfg)
-        if server_id is None:
-            self._declared.append(self._session.liveliness().declare_subscriber(
-                f"{self._prefix}/servers/*", self._on_liveliness, history=True))
-        return self
+            session = zenoh.open(cfg)
+        return cls(timeout_s=timeout_s, retries=retries, backoff_s=backoff_s, max_wait_s=max_wait_s,
+                   transport=ZenohTransport(session, own, prefix, server_id, api_key))
 
     # ------------------------------------------------------------ replicas
-    def _on_liveliness(self, sample) -> None:
-        import zenoh
-
-        server = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self._live_lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(server)
-            else:
-                self._live.discard(server)
-
     def live_servers(self) -> list[str]:
         """Server ids announced by liveliness tokens (zenoh), or the configured URLs (HTTP)."""
-        if self.transport == "http":
-            return [t.name for t in self._targets]
-        with self._live_lock:
-            return sorted(self._live)
+        return self.transport.live_servers()
 
     def wait_for_servers(self, count: int = 1, timeout_s: float = 10.0) -> list[str]:
         """Block until at least `count` servers are live (zenoh) or the timeout passes."""
@@ -204,22 +318,9 @@ class Client:
             time.sleep(0.02)
         return self.live_servers()
 
-    def _candidates(self) -> list:
-        if self.transport == "http":
-            return self._targets[self._preferred:] + self._targets[:self._preferred]
-        if self._server_id is not None:
-            return [_ZenohTarget(self._session, self._prefix, self._server_id, self.api_key)]
-        live = self.live_servers()
-        if not live:
-            return [_ZenohTarget(self._session, self._prefix, "any", self.api_key)]
-        start = self._preferred % len(live)
-        return [_ZenohTarget(self._session, self._prefix, s, self.api_key) for s in live[start:] + live[:start]]
-
     def _fail_over(self) -> None:
         self._count("failovers")
-        self._preferred += 1
-        if self.transport == "http":
-            self._preferred %= len(self._targets)
+        self.transport.fail_over()
 
     # ------------------------------------------------------------ calls
     def request(self, endpoint: str, body: dict | None = None) -> dict:
@@ -230,7 +331,7 @@ class Client:
         for attempt in range(self.retries + 1):
             if attempt:
                 self._count("retries")
-            candidates = self._candidates()
+            candidates = self.transport.candidates()
             try:
                 return candidates[0].call(endpoint, body, self.timeout_s)
             except ServerError as e:
@@ -281,43 +382,19 @@ class Client:
 
     def health(self) -> dict:
         """HTTP: liveness and readiness of the preferred server. zenoh: the live servers, and whether
-        one of them answers `info` (it declares its queryables only once ready)."""
-        if self.transport == "http":
-            target = self._candidates()[0]
-            try:
-                target.call("healthz", None, self.timeout_s)
-            except (ServerError, TransportError) as e:
-                return {"server": target.name, "live": False, "ready": False, "error": str(e)}
-            try:
-                ready = target.call("readyz", None, self.timeout_s)
-                return {"server": target.name, "live": True, "ready": True, "status": ready}
-            except ServerError as e:
-                return {"server": target.name, "live": True, "ready": False, "status": e.problem}
-            except TransportError as e:
-                return {"server": target.name, "live": False, "ready": False, "error": str(e)}
-        live = self.live_servers()
-        try:
-            self._candidates()[0].call("info", None, self.timeout_s)
-            return {"servers": live, "live": bool(live), "ready": True}
-        except (ServerError, TransportError) as e:
-            return {"servers": live, "live": bool(live), "ready": False, "error": str(e)}
+        one of them answers `info`."""
+        return self.transport.health(self.timeout_s)
 
     # ------------------------------------------------------------ zenoh pub/sub
     def publish_steer(self, robot_id: str, task: str, observation: dict, plans, **fields) -> None:
         """Fire a steer request on P/robots/<robot_id>/steer/request (zenoh only); results arrive on
         the subscriber of `on_steer_result`. The newest waiting request per robot wins."""
-        import zenoh
-
-        self._need_zenoh()
         body = _drop_none({"task": task, "observation": _as_observation(observation),
                            "plans": np.asarray(plans, dtype=np.float32), **fields})
-        self._session.put(f"{self._prefix}/robots/{robot_id}/steer/request", codec.encode_msgpack(body),
-                          encoding=zenoh.Encoding(codec.MSGPACK),
-                          attachment=f"Bearer {self.api_key}".encode() if self.api_key else None)
+        self.transport.publish(f"robots/{robot_id}/steer/request", body)
 
     def on_steer_result(self, robot_id: str, callback: Callable[[dict | None, ServerError | None], None]):
         """Call callback(result, None) for each result, or callback(None, ServerError) for a problem."""
-        self._need_zenoh()
 
         def handle(sample) -> None:
             data = sample.payload.to_bytes()
@@ -327,27 +404,11 @@ class Client:
             else:
                 callback(codec.decode_msgpack(data), None)
 
-        sub = self._session.declare_subscriber(f"{self._prefix}/robots/{robot_id}/steer/result", handle)
-        self._declared.append(sub)
-        return sub
-
-    def _need_zenoh(self) -> None:
-        if self.transport != "zenoh":
-            raise RuntimeError("pub/sub needs a zenoh client (Client.zenoh(...))")
+        return self.transport.subscribe(f"robots/{robot_id}/steer/result", handle)
 
     # ------------------------------------------------------------ lifetime
     def close(self) -> None:
-        for entity in self._declared:
-            try:
-                entity.undeclare()
-            except Exception:  # session already closed
-                pass
-        self._declared.clear()
-        for t in self._targets:
-            t.close()
-        if self._own_session and self._session is not None:
-            self._session.close()
-            self._session = None
+        self.transport.close()
 
     def __enter__(self) -> Client:
         return self

@@ -8,9 +8,9 @@ The server runs as a real `forewarn serve` process on loopback; the baseline run
 its own copy of the same bundle, while the server is idle. Prints a table, writes JSON to
 bench/results/.
 
-    python bench/service.py                      # bundles/cup, or an untrained SmolLM2 timing bundle
-    python bench/service.py --bundle DIR --reps 10
-    python bench/service.py --quick              # tiny random bundle, few repetitions (smoke run)
+    python -m bench.service_latency              # bundles/cup, or an untrained SmolLM2 timing bundle
+    python -m bench.service_latency --bundle DIR --reps 10
+    python -m bench.service_latency --quick      # tiny random bundle, few repetitions (smoke run)
 """
 
 from __future__ import annotations
@@ -20,37 +20,23 @@ import json
 import os
 import platform
 import re
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import torch
+from forewarn_client import Client
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(REPO), str(REPO / "clients" / "python")]
-
-from forewarn_client import Client  # noqa: E402
-
-from models.aggregate import aggregate_plans  # noqa: E402
-from models.options import DEFAULT_K  # noqa: E402
-from models.steering import imagine, steer  # noqa: E402
-from models.verifiers import CALIBRATIONS  # noqa: E402
-from service.metrics import STAGES  # noqa: E402
+from bench.harness import REPO, ServerProcess
+from models.aggregate import aggregate_plans
+from models.options import DEFAULT_K
+from models.steering import imagine, steer
+from models.verifiers import CALIBRATIONS
+from service.metrics import STAGES
 
 REASONING = ("Think about each behaviour in turn: does it fulfil the task? Then end with a line "
              "'Answer: <letter>'.")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stats(values) -> dict:
@@ -117,42 +103,14 @@ def multimodal_request(info: dict, n: int, seed: int, task: str) -> dict:
 # ---------------------------------------------------------------- the server
 
 
-class ServeProcess:
-    def __init__(self, bundle: Path, threads: int, max_batch: int, calibration: str | None):
-        self.port, self.zport = free_port(), free_port()
-        self.url, self.zenoh = f"http://127.0.0.1:{self.port}", f"tcp/127.0.0.1:{self.zport}"
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "clients" / "python")]),
-               "FOREWARN_MAX_PLANS": "256", "FOREWARN_MAX_BATCH_CANDIDATES": str(6 * max_batch),
-               "FOREWARN_QUEUE_SIZE": "256", "FOREWARN_MAX_DEADLINE_MS": "3600000",
-               "FOREWARN_DEFAULT_DEADLINE_MS": "3600000"}  # big batches of a real LM on 2 cores take minutes
-        if calibration:
-            env["FOREWARN_CHOICE_CALIBRATION"] = calibration
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle), "--host", "127.0.0.1",
-             "--port", str(self.port), "--zenoh-listen", self.zenoh, "--no-multicast", "--server-id", "bench",
-             "--torch-threads", str(threads), "--max-batch", str(max_batch), "--log-level", "WARNING"],
-            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-
-    def wait_ready(self, timeout_s: float = 600) -> None:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"forewarn serve exited: {self.proc.stderr.read()[-3000:]}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        raise TimeoutError("forewarn serve did not become ready")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+def serve(bundle: Path, threads: int, max_batch: int, calibration: str | None) -> ServerProcess:
+    settings = {"torch_threads": threads, "max_batch": max_batch, "max_plans": 256,
+                "max_batch_candidates": DEFAULT_K * max_batch, "queue_size": 256,
+                # big batches of a real LM on 2 cores take minutes
+                "max_deadline_ms": 3_600_000, "default_deadline_ms": 3_600_000}
+    if calibration:
+        settings["choice_calibration"] = calibration
+    return ServerProcess(bundle, server_id="bench", zenoh=True, settings=settings).start()
 
 
 def measure_transport(client: Client, body: dict, reps: int) -> dict:
@@ -277,12 +235,12 @@ def main() -> int:
 
     bundle_path, origin = pick_bundle(args)
     print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K={DEFAULT_K}", flush=True)
-    server = ServeProcess(bundle_path, args.threads, max(concurrency), args.calibration)
+    server = serve(bundle_path, args.threads, max(concurrency), args.calibration)
     results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": DEFAULT_K,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
                      "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     try:
-        server.wait_ready()
+        server.wait_ready(600)
         with Client(server.url, timeout_s=600) as probe:
             info = probe.info()
         results["bundle_id"] = info["bundle"]["id"]
@@ -291,7 +249,8 @@ def main() -> int:
         transports = {}
         for name, make in (("http-json", lambda: Client(server.url, encoding="json", timeout_s=600)),
                            ("http-msgpack", lambda: Client(server.url, encoding="msgpack", timeout_s=600)),
-                           ("zenoh", lambda: Client.zenoh([server.zenoh], timeout_s=600, server_id="bench"))):
+                           ("zenoh", lambda: Client.zenoh([server.zenoh_endpoint], timeout_s=600,
+                                                          server_id="bench"))):
             print(f"  {name} x{args.reps} ...", flush=True)
             with make() as client:
                 transports[name] = measure_transport(client, body, args.reps)

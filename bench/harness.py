@@ -1,0 +1,157 @@
+"""Servers for tests and benchmarks: `forewarn serve` as a child process (ServerProcess) or an app
+served by uvicorn in a thread of this process (ThreadServer), a free loopback port, and the wait
+until /readyz answers 200."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(url: str, timeout_s: float, exited: Callable[[], str | None] = lambda: None,
+               probe: str = "/readyz", interval_s: float = 0.1) -> None:
+    """Until GET url+probe answers 200. `exited()` says why the server will never answer (its process
+    ended), which ends the wait at once."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        gone = exited()
+        if gone:
+            raise RuntimeError(gone)
+        try:
+            if httpx.get(f"{url}{probe}", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(interval_s)
+    raise TimeoutError(f"{url}{probe} not 200 within {timeout_s:g} s")
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: on Linux, get SIGTERM when the parent dies, so that a test run killed
+    hard (timeout, Ctrl-C twice) leaves no server behind."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class ServerProcess:
+    """`forewarn serve` as a child process with fixed ports, so that it can be killed (SIGKILL, no
+    goodbye) and started again on the same HTTP port and zenoh endpoint. Settings go in as FOREWARN_*
+    environment variables (`settings={"queue_size": 8}`)."""
+
+    def __init__(self, bundle: Path, *, server_id: str = "load", zenoh: bool = False, zenoh_mode: str = "peer",
+                 zenoh_connect: tuple[str, ...] = (), settings: dict | None = None, log_dir: Path | None = None):
+        self.bundle, self.server_id = Path(bundle), server_id
+        self.port, self.zenoh_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}" if zenoh and zenoh_mode != "client" else None
+        self.zenoh, self.zenoh_mode, self.zenoh_connect = zenoh, zenoh_mode, tuple(zenoh_connect)
+        self.settings = {"torch_threads": 1, **(settings or {})}
+        self.log_path = Path(log_dir or tempfile.mkdtemp(prefix="forewarn-serve-")) / f"{server_id}.log"
+        self.proc: subprocess.Popen | None = None
+
+    def command(self) -> list[str]:
+        cmd = [sys.executable, "-m", "service.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
+               "--port", str(self.port), "--server-id", self.server_id, "--log-format", "text"]
+        if not self.zenoh:
+            return [*cmd, "--no-zenoh"]
+        cmd += ["--no-multicast", "--zenoh-mode", self.zenoh_mode]
+        cmd += ["--zenoh-listen", self.zenoh_endpoint] if self.zenoh_endpoint else []
+        for endpoint in self.zenoh_connect:
+            cmd += ["--zenoh-connect", endpoint]
+        return cmd
+
+    def start(self) -> ServerProcess:
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+        env.update({f"FOREWARN_{k.upper()}": v if isinstance(v, str) else json.dumps(v)
+                    for k, v in self.settings.items()})
+        with open(self.log_path, "ab") as log:  # the child keeps its own copy of the descriptor
+            self.proc = subprocess.Popen(self.command(), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                         preexec_fn=_die_with_parent)
+        return self
+
+    def exited(self) -> str | None:
+        if self.proc.poll() is None:
+            return None
+        return f"{self.server_id} exited with {self.proc.returncode}:\n{self.log()[-3000:]}"
+
+    def wait_ready(self, timeout_s: float = 180.0) -> ServerProcess:
+        try:
+            wait_ready(self.url, timeout_s, self.exited)
+        except TimeoutError as e:
+            raise TimeoutError(f"{e}:\n{self.log()[-3000:]}") from None
+        return self
+
+    def kill(self) -> None:
+        """SIGKILL: the process vanishes without closing its sockets or zenoh session politely."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def stop(self, timeout_s: float = 30.0) -> int | None:
+        """SIGTERM (graceful drain), then SIGKILL if it takes longer than timeout_s."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        return self.proc.returncode
+
+    def rss_mb(self) -> float:
+        import psutil
+
+        return psutil.Process(self.proc.pid).memory_info().rss / 2**20
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+
+class ThreadServer:
+    """uvicorn serving `app` on a loopback port (a free one unless given), in a thread of this process."""
+
+    def __init__(self, app, port: int | None = None):
+        import uvicorn
+
+        self.app, self.port = app, port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+
+    @property
+    def engine(self):
+        return self.app.state.engine
+
+    def start(self, timeout_s: float = 60.0, probe: str = "/readyz") -> ThreadServer:
+        self.thread.start()
+        try:
+            wait_ready(self.url, timeout_s, probe=probe, interval_s=0.05)
+        except TimeoutError as e:
+            raise RuntimeError(f"{e}: engine {self.engine.state} {self.engine.error}") from None
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(30)

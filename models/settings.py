@@ -1,0 +1,16 @@
+"""What the models layer reads from the environment (FOREWARN_* variables); the service's Settings
+extend this class, so each variable is declared once. Importable without torch."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ModelSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="FOREWARN_", extra="ignore")
+
+    cache: Path = Field(default_factory=lambda: Path.home() / ".cache" / "forewarn",
+                        description="where built-in LM backbones are kept once converted")
