@@ -159,6 +159,24 @@ class Bundle:
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod
+    def with_cross_encoder(src: Path, verifier_dir: Path, out_dir: Path) -> Path:
+        """A copy of bundle `src` whose verifier is the cross-encoder in `verifier_dir`
+        (training.train_cross_encoder output; text only, so any bundle takes it). The LoRA verifier
+        adapter stays in the bundle, selectable with a verifier override of kind "verifier"."""
+        from models.verifiers.cross_encoder import BUNDLE_DIR, CONFIG_FILE
+
+        src, verifier_dir, out_dir = Path(src), Path(verifier_dir), Path(out_dir)
+        if not (verifier_dir / CONFIG_FILE).is_file():
+            raise BundleError(f"{verifier_dir}: {CONFIG_FILE} missing (not a train-cross-encoder verifier)")
+        manifest = Bundle.read_manifest(src)
+        tmp = _scratch(out_dir)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(BUNDLE_DIR, MANIFEST))
+        shutil.copytree(verifier_dir, tmp / BUNDLE_DIR)
+        manifest["verifier"] = VerifierSpec("cross_encoder", "judge", options={"dir": BUNDLE_DIR}).to_json()
+        manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+        return _seal(tmp, manifest, out_dir)
+
+    @staticmethod
     def halved(src: Path, out_dir: Path) -> Path:
         """A copy of bundle `src` with every float32 tensor stored as float16: half the size on disk.
         Loading casts back to the model's dtype (float32 on a CPU), so only the storage rounding

@@ -13,6 +13,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train-world-model": ("training.train_world_model", "train the RSSM world model on an HDF5 dataset"),
     "train-narrator": ("training.train_narrator", "train projector + LoRA narrator and write a bundle"),
     "train-verifier": ("training.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
+    "train-task-verifier": ("training.train_task_verifier",
+                            "train a cross-encoder verifier on contrasting tasks (the task decides its answer)"),
     "bundle": ("training.bundle_cli", "change a bundle: another verifier adapter, float16 storage"),
     "eval": ("training.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
     "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),

@@ -14,13 +14,15 @@ from pathlib import Path
 
 from models.bundle import Bundle, BundleError
 from models.verifiers import CHOICE_METHODS
+from models.verifiers.cross_encoder import CONFIG_FILE as CROSS_ENCODER_CONFIG
 from models.verifiers.local import TRAINED_CHOICE_METHOD
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True)
     sv = sub.add_parser("set-verifier", help="replace the bundle's verifier adapter")
-    sv.add_argument("--verifier", type=Path, required=True, help="verifier adapter directory (train-verifier)")
+    sv.add_argument("--verifier", type=Path, required=True,
+                    help="a train-verifier adapter directory, or a train-cross-encoder verifier directory")
     sv.add_argument("--choice-method", choices=CHOICE_METHODS, default=TRAINED_CHOICE_METHOD,
                     help="how the verifier chooses: per-candidate judgement or multiple choice")
     half = sub.add_parser("half", help="store the bundle's tensors as float16")
@@ -32,7 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     out = args.out or args.bundle
     try:
-        if args.action == "set-verifier":
+        if args.action == "set-verifier" and (args.verifier / CROSS_ENCODER_CONFIG).is_file():
+            Bundle.with_cross_encoder(args.bundle, args.verifier, out)
+        elif args.action == "set-verifier":
             Bundle.with_verifier(args.bundle, args.verifier, out, args.choice_method)
         else:
             Bundle.halved(args.bundle, out)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from models.verifiers import Items, Verifier, VerifierContext, VerifierSpec, VerifierSpecError, check_options
@@ -54,9 +55,15 @@ class CrossEncoder(nn.Module, Verifier):
         self.encoder, self.tokenizer, self.max_length = encoder, tokenizer, max_length
         self.hashes = hashes or {}
         d = encoder.config.hidden_size
-        # on [task, narration, task*narration, |task-narration|]: the product gives the task-narration
-        # interaction a direct path from the first step, instead of waiting for attention to build one
+        # pooled: [task, narration, task*narration, |task-narration|] -> log-odds of what needs no matching
+        # (a drop, a knock); match: each task token's best-matching narration token (cosine of learnt
+        # projections, which start as the identity, so "handle" meets "handle" from the first step),
+        # weighted by what the task token's context makes of it ("avoid the handle" vs "by the handle")
         self.head = nn.Sequential(nn.Linear(4 * d, d), nn.GELU(), nn.Linear(d, 1))
+        self.match_task, self.match_narration = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
+        for layer in (self.match_task, self.match_narration):
+            nn.init.eye_(layer.weight)
+        self.match_weight = nn.Sequential(nn.Linear(d, d // 2), nn.GELU(), nn.Linear(d // 2, 1))
 
     # ---------------------------------------------------------------- construction and persistence
     @classmethod
@@ -124,7 +131,14 @@ class CrossEncoder(nn.Module, Verifier):
         states = states.float()
         t = (states * first).sum(1) / first.sum(1)
         n = (states * second).sum(1) / second.sum(1).clamp(min=1)
-        return self.head(torch.cat([t, n, t * n, (t - n).abs()], -1)).squeeze(-1)
+        pooled = self.head(torch.cat([t, n, t * n, (t - n).abs()], -1)).squeeze(-1)
+        q = F.normalize(self.match_task(states), dim=-1)
+        k = F.normalize(self.match_narration(states), dim=-1)
+        sim = (q @ k.transpose(1, 2)).masked_fill(second.transpose(1, 2) == 0, -1.0)  # [B, S_task, S_narration]
+        best = sim.max(-1).values  # each token's best match among the narration's tokens
+        weight = self.match_weight(states).squeeze(-1)
+        match = (weight * best * first.squeeze(-1)).sum(1) / first.squeeze(-1).sum(1)
+        return pooled + match
 
     def _scored(self, items: Items) -> list[torch.Tensor]:
         tasks, narrations, sizes = [], [], []

@@ -7,10 +7,19 @@ import itertools
 
 import torch
 
-from training.sensitivity import load_pairs, sim_narrations
 from training.sensitivity import evaluate as sensitivity
-from training.verifier_corpus import (CONSTRAINTS, GOALS_PICK, GOALS_PLACE, HAZARDS, SYNONYMS, TARGETS, THINGS,
-                                      possessive, sample_task)
+from training.sensitivity import load_pairs, sim_narrations
+from training.verifier_corpus import (
+    CONSTRAINTS,
+    GOALS_PICK,
+    GOALS_PLACE,
+    HAZARDS,
+    SYNONYMS,
+    TARGETS,
+    THINGS,
+    possessive,
+    sample_task,
+)
 
 
 def _corpus_clauses() -> set[str]:

@@ -177,11 +177,15 @@ def test_the_standardised_training_projector_folds_into_the_same_plain_linear():
 
 
 def test_sim_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
+    from sim.spec import shipped_specs
     from training.evaluate import sim_choice_items
 
     items = sim_choice_items(dataset, n=6, seed=0)
-    assert set(items) == {"cup_serve", "cup_oily_handle"}
-    accepted = {"cup_serve": {NARR["handle_lift"]}, "cup_oily_handle": {NARR["rim_lift"]}}
+    assert set(items) == {s.name for s in shipped_specs("cup")}
+    handle, rim = {NARR["handle_lift"]}, {NARR["rim_lift"]}
+    accepted = {"cup_serve": handle, "cup_oily_handle": rim, "cup_drink_soon": handle, "cup_dentist": handle,
+                "cup_varnished_handle": rim}
+    assert set(accepted) == set(items)
     for name, its in items.items():
         assert len(its) == 6
         for it in its:
