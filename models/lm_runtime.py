@@ -8,13 +8,26 @@ asked lives in models/narrator.py and models/verifiers/.
 
 Inference is batched: prompts share their longest common token prefix, computed once and expanded;
 the rest is left-padded into one batch; decoding is greedy with the KV cache; label scoring reads the
-log-likelihood of given answer tokens at the last position."""
+log-likelihood of given answer tokens at the last position.
+
+Two things make serving cheaper without changing any output:
+- prefix KV cache: the key/values of a shared prompt prefix (the narration prompt's system turn, say)
+  are kept after their first computation and reused while the weights and the active adapter are the
+  same (any in-place change of a parameter, e.g. an optimiser step, invalidates them);
+- speculative greedy decoding: a DraftTable of what the LM itself decoded before (narrations repeat
+  their canonical phrasings) proposes the next tokens of each row; one forward reads the model's own
+  argmax after every drafted token, keeps the drafted tokens up to the first disagreement and then the
+  model's token. Every emitted token is the argmax after exactly the tokens before it, as in plain
+  greedy decoding; a wrong draft costs compute, never a different answer. The first draft rides along
+  with the prompt, so a narration the table knows takes one forward."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import shutil
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -81,6 +94,66 @@ def portable_adapter_config(adapter_dir: Path) -> None:
     path.write_text(json.dumps(cfg, indent=2))
 
 
+class DraftTable:
+    """Token sequences an LM decoded, as an n-gram index that drafts continuations for speculative
+    greedy decoding: the next token after the longest (up to max_n) matching suffix of what a row has
+    so far, chained. START stands before every sequence, so openings are drafted too. Holds at most
+    `capacity` distinct sequences (the oldest are forgotten first). Drafts only decide how much work a
+    decode does, never what it returns."""
+
+    START = -1
+
+    def __init__(self, max_n: int = 8, capacity: int = 1024):
+        self.max_n, self.capacity = max_n, capacity
+        self._next: dict[tuple[int, ...], dict[int, int]] = {}  # n-gram -> {next token: count}
+        self._seqs: OrderedDict[tuple[int, ...], None] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._seqs)
+
+    def _grams(self, seq: tuple[int, ...]):
+        for end in range(1, len(seq)):
+            for n in range(1, min(self.max_n, end) + 1):
+                yield seq[end - n:end], seq[end]
+
+    def add(self, tokens: Sequence[int]) -> None:
+        seq = (self.START, *tokens)
+        with self._lock:
+            if seq in self._seqs:
+                self._seqs.move_to_end(seq)
+                return
+            self._seqs[seq] = None
+            for gram, nxt in self._grams(seq):
+                counts = self._next.setdefault(gram, {})
+                counts[nxt] = counts.get(nxt, 0) + 1
+            while len(self._seqs) > self.capacity:
+                old, _ = self._seqs.popitem(last=False)
+                for gram, nxt in self._grams(old):
+                    counts = self._next[gram]
+                    counts[nxt] -= 1
+                    if not counts[nxt]:
+                        del counts[nxt]
+                    if not counts:
+                        del self._next[gram]
+
+    def draft(self, generated: Sequence[int], k: int) -> list[int]:
+        """Up to k tokens likely to follow `generated` (empty when nothing matches)."""
+        ctx, out = [self.START, *generated], []
+        with self._lock:
+            while len(out) < k:
+                for n in range(min(self.max_n, len(ctx)), 0, -1):
+                    counts = self._next.get(tuple(ctx[-n:]))
+                    if counts:
+                        nxt = max(counts, key=counts.__getitem__)
+                        break
+                else:
+                    break
+                out.append(nxt)
+                ctx.append(nxt)
+        return out
+
+
 class LatentLM(nn.Module):
     def __init__(self, model, tokenizer, latent_dim: int, n_latents: int = 16, prompts: dict | None = None,
                  lora: LoraSettings | None = None):
@@ -93,6 +166,12 @@ class LatentLM(nn.Module):
         p = model.get_input_embeddings().weight
         self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
         self.share_prefix = True  # run the prompts' common prefix once (off only to measure what it saves)
+        self.cache_prefix = True  # keep a shared prefix's KV between calls (off only to measure it)
+        self.speculative = True  # greedy() drafts from what it decoded before (off: one token per forward)
+        self.max_draft = 16  # most drafted tokens per row and forward (16 and 32 cost the same on Cup)
+        self.drafts: dict[str, DraftTable] = {}  # per adapter: what greedy() decoded under it
+        self._prefixes: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
+        self._active: str | None = None  # the adapter in use, as adapter() set it
         self.pad_id = tokenizer.pad_token_id
         self.stop_ids = sorted({tokenizer.eos_token_id, tokenizer.convert_tokens_to_ids("<|im_end|>")} - {None})
 
@@ -195,16 +274,20 @@ class LatentLM(nn.Module):
     @contextlib.contextmanager
     def adapter(self, name: str):
         """Run with one adapter active ('base' = no adapter)."""
-        if not self.has_adapters:  # a bare backbone, or merged: the narrator is the backbone now
-            yield
-        elif name == "base":
-            with self.model.disable_adapter():
+        previous, self._active = self._active, name
+        try:
+            if not self.has_adapters:  # a bare backbone, or merged: the narrator is the backbone now
                 yield
-        else:
-            if name not in self.model.peft_config:
-                raise ValueError(f"adapter {name!r} is not loaded (have {sorted(self.model.peft_config)})")
-            self.model.set_adapter(name)
-            yield
+            elif name == "base":
+                with self.model.disable_adapter():
+                    yield
+            else:
+                if name not in self.model.peft_config:
+                    raise ValueError(f"adapter {name!r} is not loaded (have {sorted(self.model.peft_config)})")
+                self.model.set_adapter(name)
+                yield
+        finally:
+            self._active = previous
 
     def project(self, latents: torch.Tensor) -> torch.Tensor:
         if latents.ndim != 3 or latents.shape[1:] != (self.n_latents, self.latent_dim):
@@ -233,47 +316,143 @@ class LatentLM(nn.Module):
         positions = (skip + mask.cumsum(1) - 1).clamp(min=skip)
         return embeds, mask, positions
 
-    def _prefill(self, seqs: Sequence[Sequence[int]], latents: torch.Tensor | None = None,
-                 latent_starts: Sequence[int] | None = None):
-        """Forward the prompts: their common prefix once (batch 1, expanded), the rest in one batch.
-        Returns last-position logits [B,V], the cache, the attention mask and the last positions."""
-        B = len(seqs)
+    def _prefix_len(self, seqs: Sequence[Sequence[int]], latent_starts: Sequence[int] | None) -> int:
         skip = min(_common_prefix_len(seqs), min(len(s) for s in seqs) - 1) if self.share_prefix else 0
         if latent_starts is not None:
             skip = min(skip, min(latent_starts))  # soft tokens differ per row even where ids agree
+        return skip
+
+    def _prefix_cache(self, prefix: Sequence[int], batch: int) -> DynamicCache:
+        """A cache holding `prefix` (one prompt's first tokens) for each of `batch` rows. Its key/values
+        are computed once and kept (a few, newest first) while the weights, the model object and the
+        active adapter stay the same; only without autograd."""
         cache = DynamicCache()
-        if skip:
-            prefix = torch.tensor([list(seqs[0][:skip])], device=self.device)
-            self.model(input_ids=prefix, cache=cache, use_cache=True)
-            cache.batch_repeat_interleave(B)
+        if not prefix:
+            return cache
+        keep = self.cache_prefix and not torch.is_grad_enabled()
+        key = None
+        if keep:  # any in-place change of a parameter bumps its version: stale entries never match
+            weights = hash(tuple((id(p), p._version) for p in self.model.parameters()))
+            key = (id(self.model), self._active, getattr(self.model, "active_adapter", None), weights,
+                   tuple(prefix))
+        layers = self._prefixes.get(key) if keep else None
+        if layers is None:
+            scratch = DynamicCache()
+            self.model(input_ids=torch.tensor([list(prefix)], device=self.device), cache=scratch, use_cache=True)
+            layers = [(layer.keys, layer.values) for layer in scratch.layers]
+            if keep:
+                self._prefixes[key] = layers
+                while len(self._prefixes) > 16:
+                    self._prefixes.popitem(last=False)
+        elif keep:
+            self._prefixes.move_to_end(key)
+        for i, (k, v) in enumerate(layers):
+            cache.update(k.expand(batch, -1, -1, -1), v.expand(batch, -1, -1, -1), i)
+        return cache
+
+    def clear_prefix_cache(self) -> None:
+        self._prefixes.clear()
+
+    def prefix_cache_size(self) -> int:
+        return len(self._prefixes)
+
+    def _prefill(self, seqs: Sequence[Sequence[int]], latents: torch.Tensor | None = None,
+                 latent_starts: Sequence[int] | None = None):
+        """Forward the prompts: their common prefix once (batch 1, expanded; its KV kept between
+        calls), the rest in one batch. Returns last-position logits [B,V], the cache, the attention
+        mask and the last positions."""
+        B = len(seqs)
+        skip = self._prefix_len(seqs, latent_starts)
+        cache = self._prefix_cache(seqs[0][:skip], B)
         embeds, mask, positions = self.batch_inputs(seqs, skip, latents, latent_starts)
         attn = torch.cat([torch.ones(B, skip, dtype=mask.dtype, device=self.device), mask], 1)
         out = self.model(inputs_embeds=embeds, attention_mask=attn, position_ids=positions,
                          cache=cache, use_cache=True, logits_to_keep=1)
         return out.logits[:, -1].float(), cache, attn, positions[:, -1]
 
+    def _causal_lm(self):
+        """The transformers causal LM under the peft wrapper (its LoRA layers stay in place)."""
+        return self.model.get_base_model() if self.has_adapters else self.model
+
     def greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32) -> list[str]:
-        """Greedy continuations of the prompts (batched; each stops at an end-of-turn token)."""
-        logits, cache, attn, pos = self._prefill(seqs, latents, latent_starts)
-        B = len(seqs)
-        stop = torch.tensor(self.stop_ids, device=self.device)
-        done = torch.zeros(B, dtype=torch.bool, device=self.device)
-        tokens = []
-        for step in range(max_new_tokens):
-            nxt = torch.where(done, self.pad_id, logits.argmax(-1))
-            tokens.append(nxt)
-            done |= torch.isin(nxt, stop)
-            if done.all() or step == max_new_tokens - 1:
+        """Greedy continuations of the prompts (batched; each stops at an end-of-turn token). With
+        `speculative`, drafted tokens are checked several at a time (see the module docstring); the
+        result is the same token for token, and what was decoded teaches the adapter's DraftTable."""
+        table = self.drafts.setdefault(self._active, DraftTable()) if self.speculative else None
+        causal = self._causal_lm()
+        decoder, head = causal.get_decoder(), causal.get_output_embeddings()
+        dev, B = self.device, len(seqs)
+        skip = self._prefix_len(seqs, latent_starts)
+        cache = self._prefix_cache(seqs[0][:skip], B)
+        embeds, mask, positions = self.batch_inputs(seqs, skip, latents, latent_starts)
+        stop = set(self.stop_ids)
+        out: list[list[int]] = [[] for _ in range(B)]
+        done = [False] * B
+
+        def draft(row: list[int]) -> list[int]:
+            room = max_new_tokens - len(row) - 1  # the model's own token comes after the drafted ones
+            return table.draft(row, min(self.max_draft, room)) if table is not None and room > 0 else []
+
+        def padded(rows: list[list[int]]):
+            width = max(len(r) for r in rows)
+            ids = torch.full((B, width), self.pad_id, dtype=torch.long)
+            valid = torch.zeros(B, width, dtype=mask.dtype)
+            for i, r in enumerate(rows):
+                ids[i, :len(r)] = torch.tensor(r, dtype=torch.long)
+                valid[i, :len(r)] = 1
+            return ids.to(dev), valid.to(dev)
+
+        # first forward: the prompts (left-padded) and each row's first draft (right-padded)
+        drafts = [draft([]) for _ in range(B)]
+        ids, valid = padded(drafts)
+        nextpos = (positions[:, -1] + 1).tolist()  # where each row's next cached token goes
+        steps = torch.arange(ids.shape[1], device=dev)
+        attn = torch.cat([torch.ones(B, skip, dtype=mask.dtype, device=dev), mask], 1)
+        hidden = decoder(inputs_embeds=torch.cat([embeds, causal.get_input_embeddings()(ids)], 1),
+                         attention_mask=torch.cat([attn, valid], 1),
+                         position_ids=torch.cat([positions, positions[:, -1:] + 1 + steps], 1),
+                         cache=cache, use_cache=True).last_hidden_state
+        first, lead = embeds.shape[1] - 1, 0  # column predicting each row's next token; fed-token columns
+        while True:
+            rows = [i for i in range(B) if not done[i]]
+            r_idx = [i for i in rows for _ in range(len(drafts[i]) + 1)]
+            c_idx = [first + j for i in rows for j in range(len(drafts[i]) + 1)]
+            picked = head(hidden[torch.tensor(r_idx, device=dev), torch.tensor(c_idx, device=dev)])
+            pred_all = picked.float().argmax(-1).tolist()
+            keep = torch.zeros(B, hidden.shape[1] - first - 1 + lead, dtype=mask.dtype)
+            offset = 0
+            for i in rows:
+                d = drafts[i]
+                pred = pred_all[offset:offset + len(d) + 1]
+                offset += len(d) + 1
+                a = 0  # drafted tokens that are greedy's own choices
+                while a < len(d) and d[a] == pred[a] and d[a] not in stop:
+                    a += 1
+                keep[i, :lead + a] = 1
+                nextpos[i] += lead + a
+                out[i] += d[:a]
+                nxt = d[a] if a < len(d) and d[a] == pred[a] else pred[a]  # a drafted stop, or the model's
+                if len(out[i]) < max_new_tokens:
+                    out[i].append(nxt)
+                done[i] = nxt in stop or len(out[i]) >= max_new_tokens
+            attn = torch.cat([attn, keep.to(dev)], 1)  # rejected drafts stay in the cache, masked
+            if all(done):
                 break
-            attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=self.device)], 1)
-            pos = pos + 1
-            logits = self.model(input_ids=nxt[:, None], attention_mask=attn, position_ids=pos[:, None],
-                                cache=cache, use_cache=True).logits[:, -1].float()
-        out = []
-        for row in torch.stack(tokens, 1).tolist():
-            cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
-            out.append(self.tokenizer.decode(row[:cut], skip_special_tokens=True).strip())
-        return out
+            drafts = [draft(out[i]) if not done[i] else [] for i in range(B)]
+            ids, valid = padded([[out[i][-1], *drafts[i]] if not done[i] else [] for i in range(B)])
+            steps = torch.arange(ids.shape[1], device=dev)
+            hidden = decoder(input_ids=ids, attention_mask=torch.cat([attn, valid], 1),
+                             position_ids=torch.tensor(nextpos, device=dev)[:, None] + steps,
+                             cache=cache, use_cache=True).last_hidden_state
+            first, lead = 0, 1
+        if table is not None:
+            for row in out:
+                table.add(row)
+        texts = []
+        for row in out:
+            cut = next((i for i, t in enumerate(row) if t in stop), len(row))
+            texts.append(self.tokenizer.decode(row[:cut], skip_special_tokens=True).strip())
+        return texts
 
     def label_logprobs(self, seqs: Sequence[Sequence[int]], label_ids: Sequence[int], chunk: int = 48):
         """Log-probabilities of the label tokens (renormalised over the labels) at each prompt's end."""

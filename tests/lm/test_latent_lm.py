@@ -36,6 +36,7 @@ def test_projector_outputs_sit_exactly_at_latent_positions_in_training_and_infer
     latents = torch.randn(2, lm.n_latents, lm.latent_dim)
     ids, start = tiny.narrator.prompt()
     embed = lm.model.get_input_embeddings()
+    lm.clear_prefix_cache()  # so that this narration computes the shared prefix (later ones reuse it)
     with torch.no_grad():
         projected = lm.projector(latents)
         seen, handle = _capture_layer0_inputs(lm)
