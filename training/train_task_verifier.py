@@ -161,7 +161,7 @@ def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600) -> 
 def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: float = 60.0, lr: float = 1e-4,
           groups_per_step: int = 4, judge_per_step: int = 4, judge_from: int = 0, objective: str = "pairwise",
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
-          device: str = "cpu") -> dict:
+          device: str = "cpu", focus: tuple[str, ...] = (), focus_rate: float = 0.0) -> dict:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {OBJECTIVES}")
     out = Path(out)
@@ -171,7 +171,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     trainable = Trainable(recipe.model)
     optimizer = torch.optim.AdamW(recipe.param_groups, lr=lr, weight_decay=0.01)
     settings = {"kind": kind, "steps": steps, "lr": lr, "groups_per_step": groups_per_step,
-                "judge_per_step": judge_per_step, "judge_from": judge_from, "objective": objective, "seed": seed}
+                "judge_per_step": judge_per_step, "judge_from": judge_from, "objective": objective, "seed": seed,
+                "focus": list(focus), "focus_rate": focus_rate}
     state = {"step": 0, "best": {"score": -1.0, "step": 0}, "history": [], "train_seconds": 0.0,
              "settings": settings}
     ckpt = out / "checkpoint"
@@ -186,7 +187,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
         val[f"judge_{split}"] = list(judge_items(split, n_val, seed + 1000))
     # the data stream continues where a resumed run stopped, without replaying its items
     rng_tag = f"{seed}-{state['step']}"
-    groups, judges = contrast_groups("train", 1 << 30, rng_tag), judge_items("train", 1 << 30, rng_tag)
+    groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
+    judges = judge_items("train", 1 << 30, rng_tag)
 
     bar = tqdm(total=steps, initial=state["step"], desc=kind, unit="step", dynamic_ncols=True)
     budget_end = time.time() + minutes * 60 - state["train_seconds"]
@@ -247,6 +249,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="step from which judge items join (before it: contrast groups only, the signal that "
                         "needs the task, which judge items' clumsy failures would otherwise drown)")
     p.add_argument("--objective", choices=OBJECTIVES, default="pairwise")
+    p.add_argument("--focus", nargs="*", default=[], help="corpus things to draw more often (e.g. cup fork)")
+    p.add_argument("--focus-rate", type=float, default=0.0, help="how often a contrast group is about --focus")
     p.add_argument("--val-every", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
@@ -256,7 +260,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.kind, args.steps, args.minutes, args.lr, args.groups, args.judge_items,
-                   args.judge_from, args.objective, args.val_every, seed=args.seed, device=args.device)
+                   args.judge_from, args.objective, args.val_every, seed=args.seed, device=args.device,
+                   focus=tuple(args.focus), focus_rate=args.focus_rate)
     print(f"{report['step']} steps; best {report['best']}; calibration {report.get('calibration')}; "
           f"wrote {args.out}/verifier (bundle it: forewarn bundle set-verifier --verifier {args.out}/verifier)")
     return 0

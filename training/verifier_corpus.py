@@ -13,7 +13,7 @@ held-out phrasings and hazard words of our own (`split="unseen"`). Training item
 from __future__ import annotations
 
 import random
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 # ---------------------------------------------------------------------------------------------- world
@@ -625,11 +625,15 @@ class ContrastGroup:
     split: str
 
 
-def contrast_groups(split: str, n: int, seed: int) -> Iterator[ContrastGroup]:
+def contrast_groups(split: str, n: int, seed: int, focus: Sequence[str] = (), focus_rate: float = 0.0
+                    ) -> Iterator[ContrastGroup]:
+    """`focus`: things drawn `focus_rate` of the time (the rest from all THINGS), to spend more of a
+    short training run on the objects a deployment handles."""
     rng = random.Random(f"contrast-{split}-{seed}")
     made = 0
     while made < n:
-        task = sample_task(rng, split)
+        thing = THINGS[rng.choice(list(focus))] if focus and rng.random() < focus_rate else None
+        task = sample_task(rng, split, thing)
         phase = _phase(task, rng)
         reached = [o for o in _outcomes(task, phase) if task.goal_reached(o)]
         good = [o for o in reached if task.success(o)]
