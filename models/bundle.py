@@ -55,6 +55,14 @@ def _hash_tree(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != MANIFEST}
 
 
+def _halve(path: Path) -> None:
+    """Rewrite a safetensors file with its float32 tensors as float16."""
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+        state = {k: f.get_tensor(k) for k in f.keys()}
+    save_file({k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}, str(path), metadata=meta)
+
+
 def _scratch(out_dir: Path) -> Path:
     """The directory a bundle is assembled in before _seal moves it to out_dir (stale ones removed)."""
     tmp = out_dir.with_name(out_dir.name + ".tmp")
@@ -159,11 +167,13 @@ class Bundle:
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod
-    def with_cross_encoder(src: Path, verifier_dir: Path, out_dir: Path) -> Path:
+    def with_cross_encoder(src: Path, verifier_dir: Path, out_dir: Path, half: bool = True) -> Path:
         """A copy of bundle `src` whose verifier is the cross-encoder in `verifier_dir`
-        (training.train_cross_encoder output; text only, so any bundle takes it). The LoRA verifier
-        adapter stays in the bundle, selectable with a verifier override of kind "verifier"."""
-        from models.verifiers.cross_encoder import BUNDLE_DIR, CONFIG_FILE
+        (training.train_task_verifier output; text only, so any bundle takes it), its weights stored as
+        float16 unless `half` is False (loading casts them back; bench/verifier_compare.py measures both).
+        The LoRA verifier adapter stays in the bundle, selectable with a verifier override of kind
+        "verifier"."""
+        from models.verifiers.cross_encoder import BUNDLE_DIR, CONFIG_FILE, WEIGHTS_FILE
 
         src, verifier_dir, out_dir = Path(src), Path(verifier_dir), Path(out_dir)
         if not (verifier_dir / CONFIG_FILE).is_file():
@@ -172,6 +182,8 @@ class Bundle:
         tmp = _scratch(out_dir)
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(BUNDLE_DIR, MANIFEST))
         shutil.copytree(verifier_dir, tmp / BUNDLE_DIR)
+        if half:
+            _halve(tmp / BUNDLE_DIR / WEIGHTS_FILE)
         manifest["verifier"] = VerifierSpec("cross_encoder", "judge", options={"dir": BUNDLE_DIR}).to_json()
         manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
         return _seal(tmp, manifest, out_dir)
@@ -187,11 +199,7 @@ class Bundle:
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST))
         for rel in manifest["files"]:
             if rel.endswith(".safetensors"):
-                with safe_open(str(tmp / rel), "pt") as f:
-                    meta = f.metadata()
-                    state = {k: f.get_tensor(k) for k in f.keys()}
-                state = {k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}
-                save_file(state, str(tmp / rel), metadata=meta)
+                _halve(tmp / rel)
         manifest["storage_dtype"] = "float16"
         return _seal(tmp, manifest, out_dir)
 
