@@ -14,14 +14,15 @@ are the signal that depends on the task.
 Validation every --val-every steps: flip accuracy on contrast groups with seen and with unseen corpus
 phrasings, judge accuracy, and the flip rate on the `dev` sensitivity pairs; the best by their mean is
 kept in OUT/verifier and, at the end, calibrated on training phrasings. Checkpoints (safetensors, the
-trainable tensors only) go to OUT/checkpoint every few minutes and on Ctrl-C; rerunning the same
-command resumes."""
+trainable tensors only) go to OUT/checkpoint every few minutes and on Ctrl-C or SIGTERM (which then
+end the run as its budget would); rerunning the same command resumes."""
 
 from __future__ import annotations
 
 import argparse
 import itertools
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -158,6 +159,10 @@ def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600) -> 
     return calibration
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: float = 60.0, lr: float = 1e-4,
           groups_per_step: int = 4, judge_per_step: int = 4, judge_from: int = 0, objective: str = "pairwise",
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
@@ -190,6 +195,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
     judges = judge_items("train", 1 << 30, rng_tag)
 
+    # a background job ignores Ctrl-C's SIGINT; `kill` (SIGTERM) stops it as cleanly
+    signal.signal(signal.SIGTERM, _interrupt)
     bar = tqdm(total=steps, initial=state["step"], desc=kind, unit="step", dynamic_ncols=True)
     budget_end = time.time() + minutes * 60 - state["train_seconds"]
     last_ckpt, t_start = time.time(), time.time() - state["train_seconds"]
