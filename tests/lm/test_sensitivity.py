@@ -4,6 +4,7 @@ it claims: a verifier that ignores the task cannot pass."""
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import torch
 
@@ -80,3 +81,15 @@ def test_a_verifier_that_ignores_the_task_flips_no_pair():
 def test_candidates_are_the_simulators_own_phrasings():
     cands = sim_narrations("cup")
     assert "by the handle" in cands["a"][0] and "finger inside" in cands["b"][0] and "knocks" in cands["distractor"][0]
+
+
+def test_the_shipped_cup_verifier_ranks_handle_and_rim_by_what_the_task_asks():
+    from models.bundle import Bundle
+
+    bundle = Bundle.load(Path(__file__).resolve().parents[2] / "bundles" / "cup", device="cpu")
+    cands = sim_narrations("cup", canonical_only=True)
+    handle, rim = cands["a"][0], cands["b"][0]
+    by_handle = bundle.verifier.choose("Pick up the cup by its handle.", [handle, rim])
+    not_handle = bundle.verifier.choose("Pick up the cup without touching the handle.", [handle, rim])
+    assert by_handle[0] > by_handle[1], by_handle
+    assert not_handle[1] > not_handle[0], not_handle
