@@ -46,6 +46,19 @@ def test_no_sensitivity_description_contains_a_clause_the_corpus_can_write():
     assert not hits, hits[:5]
 
 
+def test_the_held_out_sim_specs_are_sensitivity_descriptions():
+    """So the clause test above covers the closed-loop specs written for this evaluation too."""
+    import json
+
+    from training.verifier_corpus import PAPER_TASKS
+
+    specs = Path(__file__).resolve().parents[2] / "sim" / "specs"
+    paper = {t[0] for t in PAPER_TASKS.values()}
+    ours = {json.loads(f.read_text())["description"] for f in specs.glob("*.json")} - paper
+    assert len(ours) >= 6
+    assert ours <= {d for p in load_pairs("eval") for d in (p.first, p.second)}
+
+
 def test_no_sensitivity_description_is_a_corpus_task():
     descriptions = {d.lower().rstrip(".") for p in load_pairs() for d in (p.first, p.second)}
     rng = __import__("random").Random(0)
