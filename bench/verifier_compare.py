@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from bench.verifier_ablation import record
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
 from training.verifier_corpus import PAPER_TASKS, choice_items, contrast_groups, judge_items, paper_choice_items
@@ -93,7 +94,7 @@ def _training_summary(report: dict) -> str:
     s = report.get("settings", {})
     return (f"{s.get('objective')} loss, {s.get('groups_per_step')} contrast groups + {s.get('judge_per_step')} "
             f"judge items/step (judge from step {s.get('judge_from', 0)}), lr {s.get('lr')}, "
-            f"best of {report.get('step')} steps @ {report.get('best', {}).get('step')}")
+            f"best of {report.get('step')} steps @ {report.get('best', {}).get('step')}, float32")
 
 
 def main() -> int:
@@ -116,14 +117,12 @@ def main() -> int:
     for path in args.bundle:
         for kind in args.bundle_kind or [None]:
             b = Bundle.load(path, device="cpu", verifier={"kind": kind} if kind else None)
-            rows.append(row(f"{path.name}: {b.verifier_spec.kind}", b.verifier, {"training": "shipped"}, args.n,
+            rows.append(row(f"{path.name}: {b.verifier_spec.kind}", b.verifier, {"training": "as shipped"}, args.n,
                             args.seed))
             del b
     for path in args.cross_encoder:
-        report = json.loads((path.parent / "report.json").read_text()) if (path.parent / "report.json").is_file() \
-            else {}
         rows.append(row(f"cross-encoder {path.parent.name}", CrossEncoder.load(path),
-                        {"training": _training_summary(report)}, args.n, args.seed))
+                        {"training": _training_summary(record(path.parent))}, args.n, args.seed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rows, indent=2))
     args.out.with_suffix(".md").write_text(markdown(rows))
