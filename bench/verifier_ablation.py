@@ -49,15 +49,21 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def write_table(out: Path, rows: list[dict], md: str) -> None:
+    """rows as JSON at `out`, the markdown table beside it (.md), and the table on stdout."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=2))
+    out.with_suffix(".md").write_text(md)
+    print(md)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
     p.add_argument("--out", type=Path, default=RESULTS / "verifier_ablation.json")
     args = p.parse_args()
     rows = [row(label, Path(path)) for label, _, path in (r.rpartition("=") for r in args.runs)]
-    args.out.write_text(json.dumps(rows, indent=2))
-    args.out.with_suffix(".md").write_text(markdown(rows))
-    print(markdown(rows))
+    write_table(args.out, rows, markdown(rows))
     return 0
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from bench.verifier_ablation import record
+from bench.verifier_ablation import record, write_table
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
 from training.verifier_corpus import PAPER_TASKS, choice_items, contrast_groups, judge_items, paper_choice_items
@@ -123,10 +123,7 @@ def main() -> int:
     for path in args.cross_encoder:
         rows.append(row(f"cross-encoder {path.parent.name}", CrossEncoder.load(path),
                         {"training": _training_summary(record(path.parent))}, args.n, args.seed))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2))
-    args.out.with_suffix(".md").write_text(markdown(rows))
-    print(markdown(rows))
+    write_table(args.out, rows, markdown(rows))
     return 0
 
 
