@@ -4,6 +4,12 @@ same run on the same model, the paper-style pipeline (one narration at a time, t
 reasoning to pick) as the baseline, reported as a ratio. Plan aggregation is also timed against
 tslearn's TimeSeriesKMeans (the paper's implementation).
 
+Also: the cold start (process start to /readyz 200); the msgpack p50 again while a second process keeps
+every core busy (`--no-load` skips it); and the LM runtime's decoding candidates, one row each, on a
+fixed set of requests (`--candidates N`, simulator observations with the base policy's plans when
+the bundle is a simulator task's, else synthetic ones): latency by stage, and on how many requests
+the narrations and the choice are those of the first row (the decoder before these changes).
+
 The server runs as a real `forewarn serve` process on loopback; the baseline runs in this process on
 its own copy of the same bundle, while the server is idle. Prints a table, writes JSON to
 bench/results/.
@@ -11,6 +17,7 @@ bench/results/.
     python -m bench.service_latency              # bundles/cup, or an untrained SmolLM2 timing bundle
     python -m bench.service_latency --bundle DIR --reps 10
     python -m bench.service_latency --quick      # tiny random bundle, few repetitions (smoke run)
+    python -m bench.service_latency --only-candidates --candidates 50   # the decoding rows alone
 """
 
 from __future__ import annotations
@@ -20,20 +27,30 @@ import json
 import os
 import platform
 import re
+import subprocess
+import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
-import torch
-from forewarn_client import Client
+# OpenMP reads its wait policy once, when torch loads: by default a thread that has finished its share
+# of an operation spins, and beside another busy process (the competing load below, a training job)
+# two spinning threads made every stage several times slower (narrate 1.8 s -> 8-10 s at 2 threads on
+# the 2-core machine); passive waiting keeps 2 threads as fast as 1 there. The servers inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from bench.harness import REPO, ServerProcess
-from models.aggregate import aggregate_plans
-from models.options import DEFAULT_K
-from models.steering import imagine, steer
-from models.verifiers import CALIBRATIONS
-from service.metrics import STAGES
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from forewarn_client import Client  # noqa: E402
+
+from bench.harness import REPO, ServerProcess  # noqa: E402
+from models.aggregate import aggregate_plans  # noqa: E402
+from models.lm_runtime import RuntimeMemory  # noqa: E402
+from models.options import DEFAULT_K  # noqa: E402
+from models.steering import imagine, steer  # noqa: E402
+from models.verifiers import CALIBRATIONS  # noqa: E402
+from service.metrics import STAGES  # noqa: E402
 
 REASONING = ("Think about each behaviour in turn: does it fulfil the task? Then end with a line "
              "'Answer: <letter>'.")
@@ -204,6 +221,112 @@ def steer_inprocess(bundle, body: dict, options) -> dict:
     return {**{f"{s}_ms": v for s, v in decision.stage_ms.items()}, "total_ms": (time.perf_counter() - t0) * 1000}
 
 
+# ---------------------------------------------------------------- competing load, cold start
+
+LOAD_SCRIPT = ("import torch, sys; torch.set_num_threads(int(sys.argv[1])); a = torch.randn(384, 384)\n"
+               "while True: a = torch.tanh(a @ a)")
+
+
+@contextmanager
+def competing_load(threads: int):
+    """A second process keeping `threads` cores busy (matrix products, as a training job would, with
+    OpenMP's default spinning waits)."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    proc = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(threads)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2)  # running before the first request
+        yield proc
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+# ---------------------------------------------------------------- LM runtime candidates on fixed requests
+
+# name -> LatentLM switches; the first row is the reference the others are compared with
+_OFF = {"speculative": False, "cache_prefix": False, "cache_scores": False}
+DECODING_CANDIDATES = {
+    "plain greedy, prefix recomputed, every pass computed (before)": _OFF,
+    "prefix KV kept from load": {**_OFF, "cache_prefix": True},
+    "repeated label scoring answered from memory": {**_OFF, "cache_scores": True},
+    "speculative (own n-gram drafts)": {**_OFF, "speculative": True},
+    "all three (default)": {"speculative": True, "cache_prefix": True, "cache_scores": True},
+}
+
+
+PAPER_SPECS = ("cup_serve", "cup_oily_handle", "fork_sanitation", "fork_contact")  # the paper's descriptions
+
+
+def fixed_requests(bundle, n: int, seed: int = 123) -> tuple[list[dict], str]:
+    """n steer requests: for a simulator task's bundle (same cameras), seeded resets of that task with
+    100 base-policy plans each, the paper's task descriptions for it in turn; else synthetic ones."""
+    task = bundle.manifest["name"].split("-")[0]
+    try:
+        from sim.env import TabletopEnv
+        from sim.episode import episode_seeds
+        from sim.policy import BasePolicy
+        from sim.scene import CAMERAS
+        from sim.spec import load_spec
+
+        descriptions = [load_spec(name).description for name in PAPER_SPECS if name.startswith(f"{task}_")]
+        if not descriptions or list(CAMERAS) != list(bundle.world_model.cfg.cameras):
+            raise ValueError(f"{task}: not a simulator task of this bundle")
+        env = TabletopEnv(task)
+    except (ImportError, ValueError):
+        info = {"observation": {"cameras": list(bundle.world_model.cfg.cameras),
+                                "image_shape": [bundle.world_model.cfg.image_size] * 2 + [3],
+                                "proprio_dim": bundle.world_model.cfg.proprio_dim},
+                "action": bundle.manifest["action"]}
+        return [multimodal_request(info, 100, seed + i, "pick up the cup by its handle and keep it upright")
+                for i in range(n)], "synthetic"
+    policy, phase, out = BasePolicy(env.task), env.task.phases[0], []
+    for i in range(n):
+        scene, rng, _ = episode_seeds(seed, i, "eval")
+        env.reset(scene)
+        plans, _ = policy.sample(env, phase, 100, rng)
+        out.append({"task": descriptions[i % len(descriptions)], "observation": env.observe(),
+                    "plans": plans.astype(np.float32), "k": DEFAULT_K})
+    env.close()
+    return out, f"simulator {task} (seeded resets, base-policy plans), {len(descriptions)} task descriptions"
+
+
+def decoding_candidates(bundle, requests: list[dict], options) -> dict:
+    """Every candidate on every request, in turn per request (so all see the same machine load). Each
+    keeps its own runtime memory (draft table, prefix KV, remembered label scores), empty at the first
+    request and filled by the requests before, as in a server since its start."""
+    lm = bundle.lm
+    saved = {k: getattr(lm, k) for k in (*_OFF, "memory")}
+    memories = {name: RuntimeMemory() for name in DECODING_CANDIDATES}  # no row profits from another's work
+    runs = {name: [] for name in DECODING_CANDIDATES}
+    try:
+        for body in requests:
+            for name, switches in DECODING_CANDIDATES.items():
+                for k, v in switches.items():
+                    setattr(lm, k, v)
+                lm.memory = memories[name]
+                t0 = time.perf_counter()
+                d = steer(bundle, body["observation"], body["plans"], body["task"], body["k"], options)
+                runs[name].append({"stage_ms": {**d.stage_ms, "total": (time.perf_counter() - t0) * 1000},
+                                   "narrations": [c.narration for c in d.candidates], "chosen": d.chosen})
+    finally:
+        for k, v in saved.items():
+            setattr(lm, k, v)
+    reference = runs[next(iter(DECODING_CANDIDATES))]
+    out = {}
+    for name, rs in runs.items():
+        same_text = [r["narrations"] == ref["narrations"] for r, ref in zip(rs, reference, strict=True)]
+        same_choice = [r["chosen"] == ref["chosen"] for r, ref in zip(rs, reference, strict=True)]
+        out[name] = {"stage_ms": {s: stats([r["stage_ms"][s] for r in rs]) for s in STAGES if s != "queue"},
+                     "identical_narrations": int(sum(same_text)), "identical_choices": int(sum(same_choice)),
+                     "narrations_compared": int(sum(len(r["narrations"]) for r in rs)),
+                     "identical_narration_count": int(sum(a == b for r, ref in zip(rs, reference, strict=True)
+                                                          for a, b in zip(r["narrations"], ref["narrations"],
+                                                                          strict=True))),
+                     "requests": len(rs)}
+    return out
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -217,16 +340,22 @@ def main() -> int:
     parser.add_argument("--per-client", type=int, default=2, help="requests per client in the throughput runs")
     parser.add_argument("--baseline-reps", type=int, default=3)
     parser.add_argument("--reasoning-tokens", type=int, default=64, help="free-text reasoning length (baseline)")
-    # one intra-op thread: on a shared 2-core machine a second one spins against other work and is
-    # several times slower; raise it on a dedicated machine
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (server and baseline)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count(),
+                        help="torch threads, server and in process (default: one per core, with passive "
+                             "OpenMP waits; see OMP_WAIT_POLICY above)")
     parser.add_argument("--calibration", choices=CALIBRATIONS,
                         help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
     parser.add_argument("--out", help="JSON output (default bench/results/service-<bundle>.json)")
+    parser.add_argument("--candidates", type=int, default=50,
+                        help="fixed requests for the decoding-candidate rows (0: skip them)")
+    parser.add_argument("--only-candidates", action="store_true", help="the decoding-candidate rows alone")
+    parser.add_argument("--no-load", action="store_true", help="skip the run beside a competing process")
+    parser.add_argument("--load-threads", type=int, default=os.cpu_count(),
+                        help="threads of the competing process (default: every core)")
     args = parser.parse_args()
     if args.quick:
-        args.reps, args.baseline_reps, args.per_client = 3, 2, 1
+        args.reps, args.baseline_reps, args.per_client, args.candidates = 3, 2, 1, min(args.candidates, 3)
     torch.set_num_threads(args.threads)
     concurrency = [int(c) for c in args.concurrency.split(",")]
 
@@ -235,12 +364,20 @@ def main() -> int:
 
     bundle_path, origin = pick_bundle(args)
     print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K={DEFAULT_K}", flush=True)
-    server = serve(bundle_path, args.threads, max(concurrency), args.calibration)
     results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": DEFAULT_K,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
-                     "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                     "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                     "load_average_at_start": os.getloadavg()[0]}
+    if args.only_candidates:
+        bundle = Bundle.load(bundle_path, device="cpu")
+        results["bundle_id"] = bundle.bundle_id
+        return write_results(args, results, bundle)
+    t0 = time.perf_counter()
+    server = serve(bundle_path, args.threads, max(concurrency), args.calibration)
     try:
         server.wait_ready(600)
+        results["cold_start_s"] = time.perf_counter() - t0
         with Client(server.url, timeout_s=600) as probe:
             info = probe.info()
         results["bundle_id"] = info["bundle"]["id"]
@@ -255,6 +392,11 @@ def main() -> int:
             with make() as client:
                 transports[name] = measure_transport(client, body, args.reps)
         results["transports"] = transports
+        if not args.no_load:
+            print(f"  http-msgpack x{args.reps} beside a process busy on {args.load_threads} threads ...", flush=True)
+            with competing_load(args.load_threads), Client(server.url, encoding="msgpack", timeout_s=600) as client:
+                results["under_load"] = {"load_threads": args.load_threads,
+                                         **measure_transport(client, body, args.reps)}
         results["throughput"] = []
         for c in concurrency:
             print(f"  throughput, {c} concurrent clients ...", flush=True)
@@ -292,6 +434,17 @@ def main() -> int:
         results["aggregation_ms"]["tslearn"] = (time.perf_counter() - t0) * 1000
         results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
 
+    return write_results(args, results, bundle, options)
+
+
+def write_results(args, results: dict, bundle, options=None) -> int:
+    from service.settings import Settings
+
+    if args.candidates:
+        options = options or Settings(zenoh=False, choice_calibration=args.calibration).steer_options()
+        requests, source = fixed_requests(bundle, args.candidates)
+        print(f"  decoding candidates on {len(requests)} fixed requests ({source}) ...", flush=True)
+        results["decoding_candidates"] = {"requests": source, "rows": decoding_candidates(bundle, requests, options)}
     md = report_markdown(results)
     print("\n" + md)
     name = results["bundle_id"].split("@")[0] + (f"-{args.calibration}" if args.calibration else "")
@@ -304,35 +457,70 @@ def main() -> int:
 
 
 def report_markdown(r: dict) -> str:
-    """The tables of a run as markdown: printed, and written next to the JSON."""
+    """The tables of a run as markdown: printed, and written next to the JSON (a section for each part
+    the run measured)."""
     ms = lambda v: f"{v:.0f}"  # noqa: E731
     out = [f"# /steer N={r['n']} -> K={r['k']}", "",
-           f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads, "
-           f"{r['cpu_count']} CPU cores, choice calibration {r['choice_calibration']}, {r['time']}.", "",
-           "## Latency by stage, in process, same bundle, alternating runs (median ms)", "",
-           "| pipeline | " + " | ".join(STAGES[1:]) + " |", "|---" * len(STAGES) + "|"]
-    for label, key in (("paper-style sequential baseline", "baseline_paper_style_ms"),
-                       ("FOREWARN service pipeline", "service_pipeline_inprocess_ms")):
-        out.append(f"| {label} | " + " | ".join(ms(r[key][s]["median"]) for s in STAGES[1:]) + " |")
-    out += ["", "Speed-up vs the sequential baseline: "
-            + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()) + ".", "",
-            "## End to end over each transport (ms; server stages are medians)", "",
-            "| transport | e2e median | e2e p95 | " + " | ".join(STAGES[:-1]) + " |", "|---" * (len(STAGES) + 2) + "|"]
-    for name, t in r["transports"].items():
-        e = t["end_to_end_ms"]
-        out.append(f"| {name} | {ms(e['median'])} | {ms(e['p95'])} | "
-                   + " | ".join(ms(t["server_ms"][s]["median"]) for s in STAGES[:-1]) + " |")
-    out += ["", "## Throughput", "", "| clients | req/s | latency median | latency p95 | mean batch |",
-            "|---|---|---|---|---|"]
-    for t in r["throughput"]:
-        out.append(f"| {t['concurrency']} | {t['throughput_per_s']:.2f} | {ms(t['latency_ms']['median'])} | "
-                   f"{ms(t['latency_ms']['p95'])} | {t['mean_batch_size']:.2f} |")
-    a = r["aggregation_ms"]
-    line = f"Aggregation of N={r['n']}: ours {a['ours']:.1f} ms"
-    if "tslearn" in a:
-        line += (f", tslearn {a['tslearn']:.0f} ms ({a['tslearn'] / a['ours']:.0f}x), "
-                 f"ARI vs tslearn {a['ari_vs_tslearn']:.3f}")
-    return "\n".join(out + ["", line + "."]) + "\n"
+           f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads "
+           f"(OMP_WAIT_POLICY {r.get('omp_wait_policy') or 'unset'}), "
+           f"{r['cpu_count']} CPU cores, choice calibration {r.get('choice_calibration', 'of the bundle')}, "
+           f"{r['time']}, load average {r['load_average_at_start']:.2f} at the start.", ""]
+    if "cold_start_s" in r:
+        out += [f"Cold start (`forewarn serve` to /readyz 200): {r['cold_start_s']:.1f} s.", ""]
+    if "baseline_paper_style_ms" in r:
+        out += ["## Latency by stage, in process, same bundle, alternating runs (median ms)", "",
+                "| pipeline | " + " | ".join(STAGES[1:]) + " |", "|---" * len(STAGES) + "|"]
+        for label, key in (("paper-style sequential baseline", "baseline_paper_style_ms"),
+                           ("FOREWARN service pipeline", "service_pipeline_inprocess_ms")):
+            out.append(f"| {label} | " + " | ".join(ms(r[key][s]["median"]) for s in STAGES[1:]) + " |")
+        out += ["", "Speed-up vs the sequential baseline: "
+                + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()) + ".", ""]
+    if "transports" in r:
+        out += ["## End to end over each transport (ms; server stages are medians)", "",
+                "| transport | e2e median | e2e p95 | " + " | ".join(STAGES[:-1]) + " |",
+                "|---" * (len(STAGES) + 2) + "|"]
+        rows = list(r["transports"].items())
+        if "under_load" in r:
+            rows.append((f"http-msgpack, beside a process busy on {r['under_load']['load_threads']} threads",
+                         r["under_load"]))
+        for name, t in rows:
+            e = t["end_to_end_ms"]
+            out.append(f"| {name} | {ms(e['median'])} | {ms(e['p95'])} | "
+                       + " | ".join(ms(t["server_ms"][s]["median"]) for s in STAGES[:-1]) + " |")
+        if "under_load" in r:
+            quiet = r["transports"]["http-msgpack"]["end_to_end_ms"]["median"]
+            out += ["", f"Under the competing load the msgpack p50 is "
+                        f"{r['under_load']['end_to_end_ms']['median'] / quiet:.2f}x its value without it."]
+        out += [""]
+    if "throughput" in r:
+        out += ["## Throughput", "", "| clients | req/s | latency median | latency p95 | mean batch |",
+                "|---|---|---|---|---|"]
+        for t in r["throughput"]:
+            out.append(f"| {t['concurrency']} | {t['throughput_per_s']:.2f} | {ms(t['latency_ms']['median'])} | "
+                       f"{ms(t['latency_ms']['p95'])} | {t['mean_batch_size']:.2f} |")
+        out += [""]
+    if "decoding_candidates" in r:
+        dc = r["decoding_candidates"]
+        rows = dc["rows"]
+        n = next(iter(rows.values()))["requests"]
+        out += [f"## LM decoding candidates, in process, {n} fixed requests ({dc['requests']})", "",
+                "Median ms by stage; identical = the narrations (all K of a request) and the choice of the "
+                "first row, request by request.", "",
+                "| decoding | " + " | ".join(STAGES[1:]) + " | identical narrations | identical choices |",
+                "|---" * (len(STAGES) + 2) + "|"]
+        for name, row in rows.items():
+            out.append(f"| {name} | " + " | ".join(ms(row["stage_ms"][s]["median"]) for s in STAGES[1:])
+                       + f" | {row['identical_narrations']}/{n} ({row['identical_narration_count']}/"
+                         f"{row['narrations_compared']} texts) | {row['identical_choices']}/{n} |")
+        out += [""]
+    if "aggregation_ms" in r:
+        a = r["aggregation_ms"]
+        line = f"Aggregation of N={r['n']}: ours {a['ours']:.1f} ms"
+        if "tslearn" in a:
+            line += (f", tslearn {a['tslearn']:.0f} ms ({a['tslearn'] / a['ours']:.0f}x), "
+                     f"ARI vs tslearn {a['ari_vs_tslearn']:.3f}")
+        out += [line + "."]
+    return "\n".join(out).rstrip() + "\n"
 
 
 if __name__ == "__main__":

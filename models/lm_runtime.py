@@ -10,7 +10,7 @@ Inference is batched: prompts share their longest common token prefix, computed 
 the rest is left-padded into one batch; decoding is greedy with the KV cache; label scoring reads the
 log-likelihood of given answer tokens at the last position.
 
-Two things make serving cheaper without changing any output:
+Three things make serving cheaper without changing any output:
 - prefix KV cache: the key/values of a shared prompt prefix (the narration prompt's system turn, say)
   are kept after their first computation and reused while the weights and the active adapter are the
   same (any in-place change of a parameter, e.g. an optimiser step, invalidates them);
@@ -19,7 +19,10 @@ Two things make serving cheaper without changing any output:
   argmax after every drafted token, keeps the drafted tokens up to the first disagreement and then the
   model's token. Every emitted token is the argmax after exactly the tokens before it, as in plain
   greedy decoding; a wrong draft costs compute, never a different answer. The first draft rides along
-  with the prompt, so a narration the table knows takes one forward."""
+  with the prompt, so a narration the table knows takes one forward;
+- label scores of a repeated call: label_logprobs() remembers its last few answers under the same
+  key as the prefix cache plus the exact prompts, so a second pass over the same prompts (a steer
+  decision that chooses by judging, then judges) costs nothing."""
 
 from __future__ import annotations
 
@@ -29,7 +32,7 @@ import shutil
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -97,17 +100,31 @@ def portable_adapter_config(adapter_dir: Path) -> None:
 class DraftTable:
     """Token sequences an LM decoded, as an n-gram index that drafts continuations for speculative
     greedy decoding: the next token after the longest (up to max_n) matching suffix of what a row has
-    so far, chained. START stands before every sequence, so openings are drafted too. Holds at most
-    `capacity` distinct sequences (the oldest are forgotten first). Drafts only decide how much work a
-    decode does, never what it returns."""
+    so far (at least two tokens of it, START included), chained. START stands before every sequence,
+    so openings are drafted too. Holds at most `capacity` distinct sequences (the oldest are forgotten
+    first). Drafts only decide how much work a decode does, never what it returns; where they are
+    mostly rejected (an LM that does not repeat itself) they shrink to `low_draft` tokens, so that
+    checking them costs little."""
 
     START = -1
 
-    def __init__(self, max_n: int = 8, capacity: int = 1024):
-        self.max_n, self.capacity = max_n, capacity
+    def __init__(self, max_n: int = 8, capacity: int = 1024, min_n: int = 2, low_draft: int = 2):
+        self.max_n, self.capacity, self.min_n, self.low_draft = max_n, capacity, min_n, low_draft
         self._next: dict[tuple[int, ...], dict[int, int]] = {}  # n-gram -> {next token: count}
         self._seqs: OrderedDict[tuple[int, ...], None] = OrderedDict()
         self._lock = threading.Lock()
+        self.drafted = self.accepted = 0  # drafted tokens checked, and how many were right (recent)
+
+    @property
+    def acceptance(self) -> float:
+        return self.accepted / self.drafted if self.drafted else 1.0
+
+    def record(self, drafted: int, accepted: int) -> None:
+        with self._lock:
+            self.drafted += drafted
+            self.accepted += accepted
+            if self.drafted > 4096:  # recent behaviour counts
+                self.drafted, self.accepted = self.drafted // 2, self.accepted // 2
 
     def __len__(self) -> int:
         return len(self._seqs)
@@ -140,9 +157,11 @@ class DraftTable:
     def draft(self, generated: Sequence[int], k: int) -> list[int]:
         """Up to k tokens likely to follow `generated` (empty when nothing matches)."""
         ctx, out = [self.START, *generated], []
+        if self.drafted >= 256 and self.acceptance < 0.2:
+            k = min(k, self.low_draft)
         with self._lock:
             while len(out) < k:
-                for n in range(min(self.max_n, len(ctx)), 0, -1):
+                for n in range(min(self.max_n, len(ctx)), min(self.min_n, len(ctx)) - 1, -1):
                     counts = self._next.get(tuple(ctx[-n:]))
                     if counts:
                         nxt = max(counts, key=counts.__getitem__)
@@ -152,6 +171,16 @@ class DraftTable:
                 out.append(nxt)
                 ctx.append(nxt)
         return out
+
+
+@dataclass
+class RuntimeMemory:
+    """What the runtime keeps between calls: per adapter the DraftTable of what greedy() decoded, the
+    prefix KV entries and the remembered label scores (all keyed so that stale entries never match)."""
+
+    drafts: dict[str | None, DraftTable] = field(default_factory=dict)
+    prefixes: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = field(default_factory=OrderedDict)
+    scores: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
 
 
 class LatentLM(nn.Module):
@@ -167,10 +196,10 @@ class LatentLM(nn.Module):
         self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
         self.share_prefix = True  # run the prompts' common prefix once (off only to measure what it saves)
         self.cache_prefix = True  # keep a shared prefix's KV between calls (off only to measure it)
+        self.cache_scores = True  # label_logprobs() answers a repeated call from memory (off: to measure it)
         self.speculative = True  # greedy() drafts from what it decoded before (off: one token per forward)
         self.max_draft = 16  # most drafted tokens per row and forward (16 and 32 cost the same on Cup)
-        self.drafts: dict[str, DraftTable] = {}  # per adapter: what greedy() decoded under it
-        self._prefixes: OrderedDict[tuple, list[tuple[torch.Tensor, torch.Tensor]]] = OrderedDict()
+        self.memory = RuntimeMemory()  # replace it to start afresh (a benchmark row, say)
         self._active: str | None = None  # the adapter in use, as adapter() set it
         self.pad_id = tokenizer.pad_token_id
         self.stop_ids = sorted({tokenizer.eos_token_id, tokenizer.convert_tokens_to_ids("<|im_end|>")} - {None})
@@ -330,31 +359,35 @@ class LatentLM(nn.Module):
         if not prefix:
             return cache
         keep = self.cache_prefix and not torch.is_grad_enabled()
-        key = None
-        if keep:  # any in-place change of a parameter bumps its version: stale entries never match
-            weights = hash(tuple((id(p), p._version) for p in self.model.parameters()))
-            key = (id(self.model), self._active, getattr(self.model, "active_adapter", None), weights,
-                   tuple(prefix))
-        layers = self._prefixes.get(key) if keep else None
+        key = (*self._state_key(), tuple(prefix)) if keep else None
+        layers = self.memory.prefixes.get(key) if keep else None
         if layers is None:
             scratch = DynamicCache()
             self.model(input_ids=torch.tensor([list(prefix)], device=self.device), cache=scratch, use_cache=True)
             layers = [(layer.keys, layer.values) for layer in scratch.layers]
             if keep:
-                self._prefixes[key] = layers
-                while len(self._prefixes) > 16:
-                    self._prefixes.popitem(last=False)
+                self.memory.prefixes[key] = layers
+                while len(self.memory.prefixes) > 16:
+                    self.memory.prefixes.popitem(last=False)
         elif keep:
-            self._prefixes.move_to_end(key)
+            self.memory.prefixes.move_to_end(key)
         for i, (k, v) in enumerate(layers):
             cache.update(k.expand(batch, -1, -1, -1), v.expand(batch, -1, -1, -1), i)
         return cache
 
+    def _state_key(self) -> tuple:
+        """What a forward's result depends on besides its inputs: the model object, the active adapter
+        and the weights (any in-place change of a parameter bumps its version, so stale entries of the
+        caches never match)."""
+        weights = hash(tuple((id(p), p._version) for p in self.model.parameters()))
+        return id(self.model), self._active, getattr(self.model, "active_adapter", None), weights
+
     def clear_prefix_cache(self) -> None:
-        self._prefixes.clear()
+        self.memory.prefixes.clear()
+        self.memory.scores.clear()
 
     def prefix_cache_size(self) -> int:
-        return len(self._prefixes)
+        return len(self.memory.prefixes)
 
     def _prefill(self, seqs: Sequence[Sequence[int]], latents: torch.Tensor | None = None,
                  latent_starts: Sequence[int] | None = None):
@@ -378,7 +411,7 @@ class LatentLM(nn.Module):
         """Greedy continuations of the prompts (batched; each stops at an end-of-turn token). With
         `speculative`, drafted tokens are checked several at a time (see the module docstring); the
         result is the same token for token, and what was decoded teaches the adapter's DraftTable."""
-        table = self.drafts.setdefault(self._active, DraftTable()) if self.speculative else None
+        table = self.memory.drafts.setdefault(self._active, DraftTable()) if self.speculative else None
         causal = self._causal_lm()
         decoder, head = causal.get_decoder(), causal.get_output_embeddings()
         dev, B = self.device, len(seqs)
@@ -430,6 +463,8 @@ class LatentLM(nn.Module):
                     a += 1
                 keep[i, :lead + a] = 1
                 nextpos[i] += lead + a
+                if table is not None and d:
+                    table.record(len(d), a)
                 out[i] += d[:a]
                 nxt = d[a] if a < len(d) and d[a] == pred[a] else pred[a]  # a drafted stop, or the model's
                 if len(out[i]) < max_new_tokens:
@@ -455,12 +490,24 @@ class LatentLM(nn.Module):
         return texts
 
     def label_logprobs(self, seqs: Sequence[Sequence[int]], label_ids: Sequence[int], chunk: int = 48):
-        """Log-probabilities of the label tokens (renormalised over the labels) at each prompt's end."""
+        """Log-probabilities of the label tokens (renormalised over the labels) at each prompt's end.
+        A call repeating one of the last few (same prompts, labels, weights, adapter) is answered from
+        memory."""
+        keep = self.cache_scores and not torch.is_grad_enabled()
+        key = (*self._state_key(), tuple(map(tuple, seqs)), tuple(label_ids), chunk) if keep else None
+        if keep and key in self.memory.scores:
+            self.memory.scores.move_to_end(key)
+            return self.memory.scores[key].clone()
         outs = []
         for i in range(0, len(seqs), chunk):
             logits = self._prefill(seqs[i:i + chunk])[0]
             outs.append(logits[:, list(label_ids)].log_softmax(-1))
-        return torch.cat(outs).cpu()
+        result = torch.cat(outs).cpu()
+        if keep:
+            self.memory.scores[key] = result.clone()
+            while len(self.memory.scores) > 4:
+                self.memory.scores.popitem(last=False)
+        return result
 
     @contextlib.contextmanager
     def inference(self, adapter: str):

@@ -57,14 +57,26 @@ def test_draft_table_continues_what_it_saw_and_forgets_the_oldest():
     assert table.draft([], 5) == []
     table.add([5, 6, 7, 8, 2])
     assert table.draft([], 3) == [5, 6, 7]
-    assert table.draft([9, 6], 10) == [7, 8, 2]  # the longest matching suffix decides
+    assert table.draft([9, 6, 7], 10) == [8, 2]  # the longest matching suffix decides ...
+    assert table.draft([9, 6], 10) == []  # ... and one matching token is not enough
     table.add([5, 6, 9, 2])
     table.add([5, 6, 9, 2])  # seen again: counted once, kept as the newest
     assert len(table) == 2
     table.add([1, 1, 2])  # over capacity: [5, 6, 7, 8, 2] is forgotten
     assert len(table) == 2
     assert table.draft([5, 6], 3) == [9, 2]
-    assert table.draft([7], 2) == []
+    assert table.draft([6, 7], 2) == []
+
+
+def test_draft_table_shrinks_its_drafts_where_they_are_mostly_rejected():
+    table = DraftTable(low_draft=2)
+    table.add(list(range(10, 40)))
+    assert len(table.draft([], 16)) == 16
+    table.record(300, 270)  # mostly right: drafts stay long
+    assert len(table.draft([], 16)) == 16
+    table.record(3000, 0)  # mostly wrong: short drafts, cheap to check
+    assert table.acceptance < 0.2
+    assert table.draft([], 16) == [10, 11]
 
 
 def test_speculative_greedy_equals_plain_greedy_on_the_tiny_bundle(tiny):
@@ -77,7 +89,7 @@ def test_speculative_greedy_equals_plain_greedy_on_the_tiny_bundle(tiny):
     # an independent reference: no KV cache at all
     assert [recomputed_greedy(lm, ids, start, latents[i:i + 1], 12) for i in range(2)] == reference[:2]
 
-    lm.drafts.clear()
+    lm.memory.drafts.clear()
     assert narrator.narrate(latents, max_new_tokens=12) == reference  # cold: an empty table
     calls, hook = count_forwards(lm)
     try:
@@ -94,7 +106,7 @@ def test_speculative_greedy_equals_plain_greedy_on_the_tiny_bundle(tiny):
 
     # wrong drafts (other latents' narrations, then junk) never change the result, nor does a cap
     # below the drafts' length
-    table = lm.drafts["narrator"]
+    table = lm.memory.drafts["narrator"]
     for row in ([7] * 40, list(range(100, 140))):
         table.add(row)
     other = torch.randn(5, lm.n_latents, lm.latent_dim) * 3
@@ -112,9 +124,9 @@ def test_speculative_greedy_equals_plain_greedy_on_real_smollm2_prompts(smollm2)
     with torch.inference_mode(), settings(lm, speculative=False, cache_prefix=False):
         reference = lm.greedy(seqs, max_new_tokens=16)
     with torch.inference_mode():
-        lm.drafts.clear()
+        lm.memory.drafts.clear()
         first = lm.encode(reference[1])
-        lm.drafts.setdefault(None, DraftTable()).add(first[:5] + lm.encode(" nothing like it at all"))
+        lm.memory.drafts.setdefault(None, DraftTable()).add(first[:5] + lm.encode(" nothing like it at all"))
         assert lm.greedy(seqs, max_new_tokens=16) == reference
         assert lm.greedy(seqs, max_new_tokens=16) == reference  # now drafted from its own output
 
@@ -140,28 +152,54 @@ def test_speculative_narration_of_the_shipped_narrator_equals_plain_greedy():
     assert bundle.narrator.narrate(latents) == reference  # warm: drafted from the first run
 
 
-def test_prefix_cache_gives_the_uncached_results_and_follows_weight_changes(tiny):
+def _scaled_weight(lm: LatentLM):
+    """A base weight of the first layer: scaling it in place is what an optimiser step looks like."""
+    return next(p for n, p in lm.model.named_parameters()
+                if "layers.0.self_attn.k_proj" in n and n.endswith("weight") and "lora" not in n)
+
+
+@pytest.mark.parametrize("cache", ["cache_prefix", "cache_scores"])
+def test_runtime_caches_give_the_uncached_results_and_follow_weight_changes(tiny, cache):
+    """The prefix KV cache and the remembered label scores, each alone: reuse gives what computing
+    again gives, and an in-place change of the weights is never answered from a stale entry."""
     lm, verifier = tiny.lm, tiny.verifier
     task, narrations = "Please serve the cup of water to the guest", ["The robot waits.", "The robot lifts the cup."]
+    off = {"cache_prefix": False, "cache_scores": False}
     lm.clear_prefix_cache()
-    with settings(lm, cache_prefix=False):
+    with settings(lm, **off):
         uncached = verifier.judge(task, narrations)
-    cached = [verifier.judge(task, narrations) for _ in range(2)]  # computes, then reuses the prefix KV
+    with settings(lm, **{**off, cache: True}):
+        cached = [verifier.judge(task, narrations) for _ in range(2)]  # computes, then reuses
     for c in cached:
         torch.testing.assert_close(c, uncached, rtol=0, atol=1e-6)
-    assert lm.prefix_cache_size() > 0
-    # an in-place change of the weights (as an optimiser step makes) must not reuse the stale prefix
-    weight = next(p for n, p in lm.model.named_parameters()
-                  if "layers.0.self_attn.k_proj" in n and n.endswith("weight") and "lora" not in n)
+    weight = _scaled_weight(lm)
     with torch.no_grad():
         weight.mul_(3.0)
     try:
-        with settings(lm, cache_prefix=False):
+        with settings(lm, **off):
             changed = verifier.judge(task, narrations)
         assert (changed - uncached).abs().max() > 1e-4  # the change matters, so the check has teeth
-        torch.testing.assert_close(verifier.judge(task, narrations), changed, rtol=0, atol=1e-6)
+        with settings(lm, **{**off, cache: True}):
+            torch.testing.assert_close(verifier.judge(task, narrations), changed, rtol=0, atol=1e-6)
     finally:
         with torch.no_grad():
             weight.div_(3.0)
     lm.clear_prefix_cache()
     assert lm.prefix_cache_size() == 0
+
+
+def test_a_repeated_judgement_runs_no_forward(tiny):
+    lm, verifier = tiny.lm, tiny.verifier
+    task, narrations = "Pick up the cup, the handle is hot", ["The robot waits.", "The robot tips the cup over."]
+    lm.clear_prefix_cache()
+    causal = lm.model.get_base_model()
+    calls = []
+    hook = causal.register_forward_hook(lambda *a: calls.append(1))
+    try:
+        first = verifier.judge(task, narrations)
+        computed = len(calls)
+        again = verifier.judge(task, narrations)
+    finally:
+        hook.remove()
+    assert computed > 0 and len(calls) == computed
+    torch.testing.assert_close(again, first, rtol=0, atol=0)
