@@ -1,7 +1,7 @@
 """Benchmark of the steering service: /steer with N plans -> K modes, per stage and end to end (median,
 p95) over HTTP-JSON, HTTP-msgpack and zenoh; throughput at 1, 4 and 16 concurrent clients; and, in the
-same run on the same model, the paper-style pipeline (one narration at a time, then free-text
-reasoning to pick) as the baseline, reported as a ratio. Plan aggregation is also timed against
+same run on the same model, the paper-style pipeline (one narration at a time with plain greedy
+decoding, then free-text reasoning to pick) as the baseline, reported as a ratio. Plan aggregation is also timed against
 tslearn's TimeSeriesKMeans (the paper's implementation).
 
 Also: the cold start (process start to /readyz 200); the msgpack p50 again while a second process keeps
@@ -34,11 +34,13 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-# OpenMP reads its wait policy once, when torch loads: by default a thread that has finished its share
-# of an operation spins, and beside another busy process (the competing load below, a training job)
-# two spinning threads made every stage several times slower (narrate 1.8 s -> 8-10 s at 2 threads on
-# the 2-core machine); passive waiting keeps 2 threads as fast as 1 there. The servers inherit it.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP reads how long an idle thread spins once, when torch loads. GNU OpenMP's default (300000
+# spins) made every stage several times slower beside another busy process (narrate 1.8 s -> 8-10 s
+# at 2 threads on the 2-core machine, beside a training job); OMP_WAIT_POLICY=PASSIVE (no spinning)
+# cures that but costs the quiet case as much (narrate 0.8 s -> 1.2-1.4 s at 2 threads); a short
+# spin keeps both (0.80 s quiet). The LM runtime takes threads away from a decode while other
+# processes are busy (models.lm_runtime.CpuShare). The servers inherit it.
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -194,9 +196,33 @@ def reasoning_pick(bundle, task: str, narrations: list[str], max_new_tokens: int
     return (LABELS.index(found[-1]) if found else 0), text
 
 
+# the LM runtime's switches, all off: plain greedy decoding, every prefix and pass computed
+PLAIN = {"speculative": False, "cache_prefix": False, "cache_scores": False}
+
+
+@contextmanager
+def lm_runtime(lm, switches: dict, memory: RuntimeMemory | None = None):
+    """The LM runtime with these switches and this memory (a fresh one by default) for the duration."""
+    saved = {k: getattr(lm, k) for k in (*switches, "memory")}
+    for k, v in switches.items():
+        setattr(lm, k, v)
+    lm.memory = memory or RuntimeMemory()
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(lm, k, v)
+
+
 def paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
-    """The paper's pipeline shape: aggregate, imagine, narrate each candidate on its own, then let the
-    LM reason in free text and read the chosen letter from its answer."""
+    """The paper's pipeline shape: aggregate, imagine, narrate each candidate on its own with plain
+    greedy decoding (the runtime's drafts and caches are this project's, not the paper's), then let
+    the LM reason in free text and read the chosen letter from its answer."""
+    with lm_runtime(bundle.lm, PLAIN):
+        return _paper_style_steer(bundle, req, k, reasoning_tokens)
+
+
+def _paper_style_steer(bundle, req, k: int, reasoning_tokens: int) -> dict:
     wm, lm = bundle.world_model, bundle.lm
     times = {}
     t0 = time.perf_counter()
@@ -231,7 +257,7 @@ LOAD_SCRIPT = ("import torch, sys; torch.set_num_threads(int(sys.argv[1])); a = 
 def competing_load(threads: int):
     """A second process keeping `threads` cores busy (matrix products, as a training job would, with
     OpenMP's default spinning waits)."""
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     proc = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(threads)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
@@ -245,12 +271,11 @@ def competing_load(threads: int):
 # ---------------------------------------------------------------- LM runtime candidates on fixed requests
 
 # name -> LatentLM switches; the first row is the reference the others are compared with
-_OFF = {"speculative": False, "cache_prefix": False, "cache_scores": False}
 DECODING_CANDIDATES = {
-    "plain greedy, prefix recomputed, every pass computed (before)": _OFF,
-    "prefix KV kept from load": {**_OFF, "cache_prefix": True},
-    "repeated label scoring answered from memory": {**_OFF, "cache_scores": True},
-    "speculative (own n-gram drafts)": {**_OFF, "speculative": True},
+    "plain greedy, prefix recomputed, every pass computed (before)": PLAIN,
+    "prefix KV kept from load": {**PLAIN, "cache_prefix": True},
+    "repeated label scoring answered from memory": {**PLAIN, "cache_scores": True},
+    "speculative (own n-gram drafts)": {**PLAIN, "speculative": True},
     "all three (default)": {"speculative": True, "cache_prefix": True, "cache_scores": True},
 }
 
@@ -295,23 +320,15 @@ def decoding_candidates(bundle, requests: list[dict], options) -> dict:
     """Every candidate on every request, in turn per request (so all see the same machine load). Each
     keeps its own runtime memory (draft table, prefix KV, remembered label scores), empty at the first
     request and filled by the requests before, as in a server since its start."""
-    lm = bundle.lm
-    saved = {k: getattr(lm, k) for k in (*_OFF, "memory")}
     memories = {name: RuntimeMemory() for name in DECODING_CANDIDATES}  # no row profits from another's work
     runs = {name: [] for name in DECODING_CANDIDATES}
-    try:
-        for body in requests:
-            for name, switches in DECODING_CANDIDATES.items():
-                for k, v in switches.items():
-                    setattr(lm, k, v)
-                lm.memory = memories[name]
+    for body in requests:
+        for name, switches in DECODING_CANDIDATES.items():
+            with lm_runtime(bundle.lm, switches, memories[name]):
                 t0 = time.perf_counter()
                 d = steer(bundle, body["observation"], body["plans"], body["task"], body["k"], options)
-                runs[name].append({"stage_ms": {**d.stage_ms, "total": (time.perf_counter() - t0) * 1000},
-                                   "narrations": [c.narration for c in d.candidates], "chosen": d.chosen})
-    finally:
-        for k, v in saved.items():
-            setattr(lm, k, v)
+            runs[name].append({"stage_ms": {**d.stage_ms, "total": (time.perf_counter() - t0) * 1000},
+                               "narrations": [c.narration for c in d.candidates], "chosen": d.chosen})
     reference = runs[next(iter(DECODING_CANDIDATES))]
     out = {}
     for name, rs in runs.items():
@@ -341,8 +358,8 @@ def main() -> int:
     parser.add_argument("--baseline-reps", type=int, default=3)
     parser.add_argument("--reasoning-tokens", type=int, default=64, help="free-text reasoning length (baseline)")
     parser.add_argument("--threads", type=int, default=os.cpu_count(),
-                        help="torch threads, server and in process (default: one per core, with passive "
-                             "OpenMP waits; see OMP_WAIT_POLICY above)")
+                        help="torch threads, server and in process (default: one per core, with short "
+                             "OpenMP spins; see GOMP_SPINCOUNT above)")
     parser.add_argument("--calibration", choices=CALIBRATIONS,
                         help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
@@ -367,7 +384,8 @@ def main() -> int:
     results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": DEFAULT_K,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
                      "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                     "openmp_env": {k: os.environ[k] for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
+                                    if k in os.environ},
                      "load_average_at_start": os.getloadavg()[0]}
     if args.only_candidates:
         bundle = Bundle.load(bundle_path, device="cpu")
@@ -462,7 +480,7 @@ def report_markdown(r: dict) -> str:
     ms = lambda v: f"{v:.0f}"  # noqa: E731
     out = [f"# /steer N={r['n']} -> K={r['k']}", "",
            f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads "
-           f"(OMP_WAIT_POLICY {r.get('omp_wait_policy') or 'unset'}), "
+           f"({', '.join(f'{k}={v}' for k, v in r.get('openmp_env', {}).items()) or 'OpenMP defaults'}), "
            f"{r['cpu_count']} CPU cores, choice calibration {r.get('choice_calibration', 'of the bundle')}, "
            f"{r['time']}, load average {r['load_average_at_start']:.2f} at the start.", ""]
     if "cold_start_s" in r:
@@ -470,7 +488,7 @@ def report_markdown(r: dict) -> str:
     if "baseline_paper_style_ms" in r:
         out += ["## Latency by stage, in process, same bundle, alternating runs (median ms)", "",
                 "| pipeline | " + " | ".join(STAGES[1:]) + " |", "|---" * len(STAGES) + "|"]
-        for label, key in (("paper-style sequential baseline", "baseline_paper_style_ms"),
+        for label, key in (("paper-style sequential baseline (plain greedy)", "baseline_paper_style_ms"),
                            ("FOREWARN service pipeline", "service_pipeline_inprocess_ms")):
             out.append(f"| {label} | " + " | ".join(ms(r[key][s]["median"]) for s in STAGES[1:]) + " |")
         out += ["", "Speed-up vs the sequential baseline: "

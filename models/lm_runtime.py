@@ -19,7 +19,8 @@ Three things make serving cheaper without changing any output:
   argmax after every drafted token, keeps the drafted tokens up to the first disagreement and then the
   model's token. Every emitted token is the argmax after exactly the tokens before it, as in plain
   greedy decoding; a wrong draft costs compute, never a different answer. The first draft rides along
-  with the prompt, so a narration the table knows takes one forward;
+  with the prompt, so a narration the table knows takes one forward, and finished rows leave the
+  batch;
 - label scores of a repeated call: label_logprobs() remembers its last few answers under the same
   key as the prefix cache plus the exact prompts, so a second pass over the same prompts (a steer
   decision that chooses by judging, then judges) costs nothing."""
@@ -28,8 +29,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -173,6 +176,59 @@ class DraftTable:
         return out
 
 
+def _busy_seconds(cpus: set[int]) -> float | None:
+    """Seconds the given CPUs spent busy (any process) since boot, from /proc/stat; None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            lines = [line.split() for line in f if line.startswith("cpu") and line[3:4].isdigit()]
+    except OSError:
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    busy = 0
+    for name, *fields in lines:
+        if int(name[3:]) in cpus:
+            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in fields[:8])
+            busy += user + nice + system + irq + softirq + steal
+    return busy / hz
+
+
+class CpuShare:
+    """How many cores a CPU decode may use now: its thread cap, or fewer while other processes keep
+    cores busy. With the cores taken by another job, a second torch thread waits on the first one
+    instead of working and a decode runs several times slower than with one thread (measured on the
+    2-core machine beside a 2-thread job: narrate 2.7 s at 2 threads, 1.7 s at 1; alone, 0.8 s at
+    2). Other processes' use is the CPUs' busy time (/proc/stat, the CPUs this process may run on)
+    less this process's own, since the previous look."""
+
+    def __init__(self, min_window_s: float = 0.2):
+        self.min_window_s = min_window_s
+        try:
+            self.cpus = set(os.sched_getaffinity(0))
+        except AttributeError:  # not Linux
+            self.cpus = set(range(os.cpu_count() or 1))
+        self._last: tuple[float, float, float] | None = None
+        self._free = float(len(self.cpus))
+
+    def free_cores(self) -> float:
+        """Cores not used by other processes over the window since the previous look (all of them at
+        the first look, or where /proc/stat cannot be read)."""
+        busy = _busy_seconds(self.cpus)
+        if busy is None:
+            return self._free
+        now, own = time.monotonic(), time.process_time()
+        if self._last is not None and now - self._last[0] >= self.min_window_s:
+            wall, busy0, own0 = now - self._last[0], self._last[1], self._last[2]
+            others = max(0.0, (busy - busy0) - (own - own0)) / wall
+            self._free = max(0.0, len(self.cpus) - others)
+        if self._last is None or now - self._last[0] >= self.min_window_s:
+            self._last = (now, busy, own)
+        return self._free
+
+    def threads(self, cap: int) -> int:
+        """cap while the cores are free; one per free core (at least one) while others are busy."""
+        return max(1, min(cap, int(self.free_cores() + 0.25)))
+
+
 @dataclass
 class RuntimeMemory:
     """What the runtime keeps between calls: per adapter the DraftTable of what greedy() decoded, the
@@ -199,6 +255,8 @@ class LatentLM(nn.Module):
         self.cache_scores = True  # label_logprobs() answers a repeated call from memory (off: to measure it)
         self.speculative = True  # greedy() drafts from what it decoded before (off: one token per forward)
         self.max_draft = 16  # most drafted tokens per row and forward (16 and 32 cost the same on Cup)
+        self.adaptive_threads = True  # a CPU decode uses fewer threads while other processes are busy
+        self.cpu_share = CpuShare()
         self.memory = RuntimeMemory()  # replace it to start afresh (a benchmark row, say)
         self._active: str | None = None  # the adapter in use, as adapter() set it
         self.pad_id = tokenizer.pad_token_id
@@ -410,7 +468,26 @@ class LatentLM(nn.Module):
     def greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32) -> list[str]:
         """Greedy continuations of the prompts (batched; each stops at an end-of-turn token). With
         `speculative`, drafted tokens are checked several at a time (see the module docstring); the
-        result is the same token for token, and what was decoded teaches the adapter's DraftTable."""
+        result is the same token for token, and what was decoded teaches the adapter's DraftTable. On a
+        CPU with `adaptive_threads`, it runs on as many of torch's threads as other processes leave
+        cores free (CpuShare), and gives the thread count back afterwards."""
+        with self._decode_threads():
+            return self._greedy(seqs, latents, latent_starts, max_new_tokens)
+
+    @contextlib.contextmanager
+    def _decode_threads(self):
+        cap = torch.get_num_threads()
+        use = self.cpu_share.threads(cap) if self.adaptive_threads and self.device.type == "cpu" and cap > 1 else cap
+        if use == cap:
+            yield
+            return
+        torch.set_num_threads(use)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(cap)
+
+    def _greedy(self, seqs, latents, latent_starts, max_new_tokens: int) -> list[str]:
         table = self.memory.drafts.setdefault(self._active, DraftTable()) if self.speculative else None
         causal = self._causal_lm()
         decoder, head = causal.get_decoder(), causal.get_output_embeddings()
@@ -428,8 +505,8 @@ class LatentLM(nn.Module):
 
         def padded(rows: list[list[int]]):
             width = max(len(r) for r in rows)
-            ids = torch.full((B, width), self.pad_id, dtype=torch.long)
-            valid = torch.zeros(B, width, dtype=mask.dtype)
+            ids = torch.full((len(rows), width), self.pad_id, dtype=torch.long)
+            valid = torch.zeros(len(rows), width, dtype=mask.dtype)
             for i, r in enumerate(rows):
                 ids[i, :len(r)] = torch.tensor(r, dtype=torch.long)
                 valid[i, :len(r)] = 1
@@ -446,22 +523,22 @@ class LatentLM(nn.Module):
                          position_ids=torch.cat([positions, positions[:, -1:] + 1 + steps], 1),
                          cache=cache, use_cache=True).last_hidden_state
         first, lead = embeds.shape[1] - 1, 0  # column predicting each row's next token; fed-token columns
+        live = list(range(B))  # the unfinished rows, in their order in the batch (finished ones leave it)
         while True:
-            rows = [i for i in range(B) if not done[i]]
-            r_idx = [i for i in rows for _ in range(len(drafts[i]) + 1)]
-            c_idx = [first + j for i in rows for j in range(len(drafts[i]) + 1)]
+            r_idx = [b for b, i in enumerate(live) for _ in range(len(drafts[i]) + 1)]
+            c_idx = [first + j for i in live for j in range(len(drafts[i]) + 1)]
             picked = head(hidden[torch.tensor(r_idx, device=dev), torch.tensor(c_idx, device=dev)])
             pred_all = picked.float().argmax(-1).tolist()
-            keep = torch.zeros(B, hidden.shape[1] - first - 1 + lead, dtype=mask.dtype)
+            keep = torch.zeros(len(live), hidden.shape[1] - first - 1 + lead, dtype=mask.dtype)
             offset = 0
-            for i in rows:
+            for b, i in enumerate(live):
                 d = drafts[i]
                 pred = pred_all[offset:offset + len(d) + 1]
                 offset += len(d) + 1
                 a = 0  # drafted tokens that are greedy's own choices
                 while a < len(d) and d[a] == pred[a] and d[a] not in stop:
                     a += 1
-                keep[i, :lead + a] = 1
+                keep[b, :lead + a] = 1
                 nextpos[i] += lead + a
                 if table is not None and d:
                     table.record(len(d), a)
@@ -471,13 +548,19 @@ class LatentLM(nn.Module):
                     out[i].append(nxt)
                 done[i] = nxt in stop or len(out[i]) >= max_new_tokens
             attn = torch.cat([attn, keep.to(dev)], 1)  # rejected drafts stay in the cache, masked
-            if all(done):
+            still = [b for b, i in enumerate(live) if not done[i]]
+            if not still:
                 break
-            drafts = [draft(out[i]) if not done[i] else [] for i in range(B)]
-            ids, valid = padded([[out[i][-1], *drafts[i]] if not done[i] else [] for i in range(B)])
+            if len(still) < len(live):  # finished rows leave the batch and the cache
+                index = torch.tensor(still, device=dev)
+                cache.batch_select_indices(index)
+                attn, live = attn[index], [live[b] for b in still]
+            for i in live:
+                drafts[i] = draft(out[i])
+            ids, valid = padded([[out[i][-1], *drafts[i]] for i in live])
             steps = torch.arange(ids.shape[1], device=dev)
             hidden = decoder(input_ids=ids, attention_mask=torch.cat([attn, valid], 1),
-                             position_ids=torch.tensor(nextpos, device=dev)[:, None] + steps,
+                             position_ids=torch.tensor([nextpos[i] for i in live], device=dev)[:, None] + steps,
                              cache=cache, use_cache=True).last_hidden_state
             first, lead = 0, 1
         if table is not None:

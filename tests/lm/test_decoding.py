@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from models.lm_runtime import DraftTable, LatentLM
+import models.lm_runtime as runtime
+from models.lm_runtime import CpuShare, DraftTable, LatentLM
 
 CUP = Path(__file__).resolve().parents[2] / "bundles" / "cup"
 
@@ -203,3 +204,56 @@ def test_a_repeated_judgement_runs_no_forward(tiny):
         hook.remove()
     assert computed > 0 and len(calls) == computed
     torch.testing.assert_close(again, first, rtol=0, atol=0)
+
+
+class _Clock:
+    def __init__(self):
+        self.wall = self.own = 0.0
+
+    def monotonic(self):
+        return self.wall
+
+    def process_time(self):
+        return self.own
+
+
+def test_cpu_share_counts_the_cores_other_processes_keep_busy(monkeypatch):
+    clock, busy = _Clock(), {"s": 0.0}
+    monkeypatch.setattr(runtime, "time", clock)
+    monkeypatch.setattr(runtime, "_busy_seconds", lambda cpus: busy["s"])
+    share = CpuShare()
+    share.cpus = {0, 1}
+    assert share.threads(2) == 2  # the first look: nothing known, all cores
+    clock.wall, clock.own, busy["s"] = 1.0, 1.8, 1.9  # 1 s: this process used 1.8 core-s of 1.9
+    assert share.threads(2) == 2
+    clock.wall, clock.own, busy["s"] = 2.0, 2.6, 3.9  # another process took 1.2 cores
+    assert share.threads(2) == 1
+    clock.wall, clock.own, busy["s"] = 2.1, 2.7, 4.0  # too short a window: the last answer holds
+    assert share.threads(2) == 1
+    clock.wall, clock.own, busy["s"] = 3.0, 4.5, 5.9  # alone again
+    assert share.threads(2) == 2 and share.threads(1) == 1
+
+
+def test_a_decode_beside_busy_cores_uses_fewer_threads_and_gives_them_back(tiny):
+    lm, narrator = tiny.lm, tiny.narrator
+    torch.manual_seed(7)
+    latents = torch.randn(3, lm.n_latents, lm.latent_dim) * 3
+    reference = plain_narrations(narrator, latents, 6)
+
+    class Busy:
+        def threads(self, cap):
+            return 1
+
+    seen = []
+    causal = lm.model.get_base_model()
+    hook = causal.get_decoder().register_forward_hook(lambda *a: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with settings(lm, cpu_share=Busy()):
+            assert narrator.narrate(latents, max_new_tokens=6) == reference
+        assert torch.get_num_threads() == 2
+    finally:
+        hook.remove()
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {1}
