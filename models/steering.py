@@ -19,7 +19,7 @@ import torch
 from models.aggregate import aggregate_plans
 from models.bundle import Bundle
 from models.options import DEFAULT_K, DEFAULT_OPTIONS, STAGES, SteerOptions
-from models.verifiers import MAX_OPTIONS, Verifier
+from models.verifiers import MAX_OPTIONS, Verifier, choice_from_judgement
 from models.world_model import WorldModel, downsample
 
 QUERY_KINDS = ("steer", "narrate", "verify")
@@ -180,10 +180,13 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
     items = [(queries[i].task, narrations[i]) for i in steer]
-    calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
-    scores = dict(zip(steer, bundle.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
     p_success = dict(zip(judged, _judge(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
                          strict=True)) if judged else {}
+    if bundle.verifier.choice_from_judge:  # one verifier pass per decision
+        scores = {i: choice_from_judgement(p_success[i]) for i in steer}
+    else:
+        calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
+        scores = dict(zip(steer, bundle.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
     t_verify = _ms(t0)
     for i in judged:
         stage[i]["verify"] = t_verify

@@ -38,6 +38,7 @@ from training.sensitivity import load_pairs
 from training.verifier_corpus import contrast_groups, judge_items
 
 OBJECTIVES = ("bce", "pairwise")
+PRECISIONS = ("auto", "bf16", "fp32")
 
 
 class Trainable(nn.Module):
@@ -58,11 +59,18 @@ class Trainable(nn.Module):
                 self.params[k].copy_(v)
 
 
+def bf16_matmul(device: str) -> bool:
+    """Whether bf16 matrix products are fast here: CUDA, or a CPU with AMX / AVX-512 bf16 (about 2x a
+    training step of fp32 on one core)."""
+    return torch.device(device).type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 class CrossEncoderRecipe:
-    def __init__(self, device: str):
+    def __init__(self, device: str, bf16: bool = False):
         from models.verifiers.cross_encoder import CrossEncoder
 
         self.verifier = self.model = CrossEncoder.create(device=device)
+        self.device_type, self.bf16 = torch.device(device).type, bf16
         # the fresh head learns 10x faster than the pretrained layers
         self.param_groups = [{"params": [p for p in self.model.encoder.parameters() if p.requires_grad], "scale": 1.0},
                              {"params": [p for m in (self.model.head, self.model.match_task,
@@ -70,7 +78,9 @@ class CrossEncoderRecipe:
                                          for p in m.parameters()], "scale": 10.0}]
 
     def forward(self, tasks, narrations, ok) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.logits(tasks, narrations), torch.zeros(())
+        # mixed precision for training steps only: validation and serving score in the model's dtype
+        with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.bf16):
+            return self.model.logits(tasks, narrations).float(), torch.zeros(())
 
     def save(self, directory: Path, extra: dict) -> None:
         self.model.save(directory, extra)
@@ -166,18 +176,23 @@ def _interrupt(signum, frame):
 def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: float = 60.0, lr: float = 1e-4,
           groups_per_step: int = 4, judge_per_step: int = 4, judge_from: int = 0, objective: str = "pairwise",
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
-          device: str = "cpu", focus: tuple[str, ...] = (), focus_rate: float = 0.0) -> dict:
+          device: str = "cpu", focus: tuple[str, ...] = (), focus_rate: float = 0.0,
+          precision: str = "auto") -> dict:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {OBJECTIVES}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
+    if precision == "auto":
+        precision = "bf16" if bf16_matmul(device) else "fp32"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    recipe = RECIPES[kind](device)
+    recipe = RECIPES[kind](device, bf16=precision == "bf16")
     trainable = Trainable(recipe.model)
     optimizer = torch.optim.AdamW(recipe.param_groups, lr=lr, weight_decay=0.01)
     settings = {"kind": kind, "steps": steps, "lr": lr, "groups_per_step": groups_per_step,
                 "judge_per_step": judge_per_step, "judge_from": judge_from, "objective": objective, "seed": seed,
-                "focus": list(focus), "focus_rate": focus_rate}
+                "focus": list(focus), "focus_rate": focus_rate, "precision": precision}
     state = {"step": 0, "best": {"score": -1.0, "step": 0}, "history": [], "train_seconds": 0.0,
              "settings": settings}
     ckpt = out / "checkpoint"
@@ -262,13 +277,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="training steps in bf16 autocast (auto: where bf16 matrix products are fast)")
 
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.kind, args.steps, args.minutes, args.lr, args.groups, args.judge_items,
                    args.judge_from, args.objective, args.val_every, seed=args.seed, device=args.device,
-                   focus=tuple(args.focus), focus_rate=args.focus_rate)
+                   focus=tuple(args.focus), focus_rate=args.focus_rate, precision=args.precision)
     print(f"{report['step']} steps; best {report['best']}; calibration {report.get('calibration')}; "
           f"wrote {args.out}/verifier (bundle it: forewarn bundle set-verifier --verifier {args.out}/verifier)")
     return 0

@@ -113,9 +113,17 @@ class VerifierContext:
     manifest: dict
 
 
+def choice_from_judgement(p_success: torch.Tensor) -> torch.Tensor:
+    """The choice distribution of a verifier that chooses by judging each candidate: softmax of the
+    log-odds of judge() output."""
+    return p_success.clamp(1e-6, 1 - 1e-6).logit().softmax(-1)
+
+
 class Verifier(Protocol):
     # True when it runs the bundle's backbone without the narrator merged in (then merging is refused)
     reads_backbone: bool = False
+    # True when choose() is choice_from_judgement(judge()): a caller that judged need not choose again
+    choice_from_judge: bool = False
 
     def choose_many(self, items: Items, calibrate: str | None = None) -> list[torch.Tensor]:
         """Per (task, narrations): probabilities over the candidates. `calibrate` overrides the

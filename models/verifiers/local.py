@@ -29,6 +29,7 @@ from models.verifiers import (
     VerifierSpec,
     VerifierSpecError,
     check_options,
+    choice_from_judgement,
 )
 
 META_FILE = "forewarn_verifier.json"  # next to a train-verifier adapter: its prompts and position prior
@@ -75,7 +76,7 @@ class LocalVerifier(Verifier):
         """`calibrate` and `method` override the spec's calibration and choice_method."""
         method = method or self.spec.choice_method
         if method == "judge":
-            return [self.choice_from_judgement(p) for p in self.judge_many(items)]
+            return [choice_from_judgement(p) for p in self.judge_many(items)]
         if method != "mcq":
             raise ValueError(f"method: {method!r} is not one of {CHOICE_METHODS}")
         mode = calibrate or self.spec.calibration
@@ -114,11 +115,9 @@ class LocalVerifier(Verifier):
                method: str | None = None) -> torch.Tensor:
         return self.choose_many([(task, narrations)], calibrate, method)[0]
 
-    @staticmethod
-    def choice_from_judgement(p_success: torch.Tensor) -> torch.Tensor:
-        """The "judge" method's choice distribution from judge() output: softmax of the log-odds (a
-        caller that already judged the candidates need not run choose again)."""
-        return p_success.clamp(1e-6, 1 - 1e-6).logit().softmax(-1)
+    @property
+    def choice_from_judge(self) -> bool:
+        return self.spec.choice_method == "judge"
 
     def judge_many(self, items: Items) -> list[torch.Tensor]:
         seqs, sizes = [], []

@@ -47,3 +47,19 @@ def test_a_batch_answers_each_query_as_it_would_alone(bundle, rng, make):
     assert [v.narration for v in together[2].results] == ["the robot lifts the cup", "the robot waits"]
     np.testing.assert_allclose([v.p_success for v in together[2].results], [v.p_success for v in alone[2].results],
                                rtol=1e-5, atol=1e-6)
+
+
+def test_a_verifier_that_chooses_by_judging_is_run_once_and_its_choice_kept(bundle, rng, make):
+    from models.bundle import Bundle
+
+    judging = Bundle.load(bundle.path, device="cpu", verifier={"kind": "verifier", "choice_method": "judge"})
+    assert judging.verifier.choice_from_judge and not bundle.verifier.choice_from_judge
+    body = make.steer(rng, n=9)
+    decision = steer(judging, body["observation"], body["plans"], body["task"], k=3)
+    narrations = [c.narration for c in decision.candidates]
+    # the scores derived from the one judge pass are what choose() itself answers
+    np.testing.assert_allclose([c.score for c in decision.candidates],
+                               judging.verifier.choose(body["task"], narrations).numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([c.p_success for c in decision.candidates],
+                               judging.verifier.judge(body["task"], narrations).numpy(), rtol=1e-5, atol=1e-6)
+    assert decision.chosen == int(np.argmax([c.score for c in decision.candidates]))
