@@ -34,13 +34,12 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-# OpenMP reads how long an idle thread spins once, when torch loads. GNU OpenMP's default (300000
-# spins) made every stage several times slower beside another busy process (narrate 1.8 s -> 8-10 s
-# at 2 threads on the 2-core machine, beside a training job); OMP_WAIT_POLICY=PASSIVE (no spinning)
-# cures that but costs the quiet case as much (narrate 0.8 s -> 1.2-1.4 s at 2 threads); a short
-# spin keeps both (0.80 s quiet). The LM runtime takes threads away from a decode while other
-# processes are busy (models.lm_runtime.CpuShare). The servers inherit it.
-os.environ.setdefault("GOMP_SPINCOUNT", "10000")
+# before torch loads: the short OpenMP spins `forewarn serve` uses (service.cli.short_openmp_spins);
+# the LM runtime takes threads away from a decode while other processes are busy
+# (models.lm_runtime.CpuShare). The servers it starts inherit both.
+from service.cli import short_openmp_spins  # noqa: E402
+
+short_openmp_spins()
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -53,6 +52,7 @@ from models.options import DEFAULT_K  # noqa: E402
 from models.steering import imagine, steer  # noqa: E402
 from models.verifiers import CALIBRATIONS  # noqa: E402
 from service.metrics import STAGES  # noqa: E402
+from service.settings import usable_cores  # noqa: E402
 
 REASONING = ("Think about each behaviour in turn: does it fulfil the task? Then end with a line "
              "'Answer: <letter>'.")
@@ -357,9 +357,8 @@ def main() -> int:
     parser.add_argument("--per-client", type=int, default=2, help="requests per client in the throughput runs")
     parser.add_argument("--baseline-reps", type=int, default=3)
     parser.add_argument("--reasoning-tokens", type=int, default=64, help="free-text reasoning length (baseline)")
-    parser.add_argument("--threads", type=int, default=os.cpu_count(),
-                        help="torch threads, server and in process (default: one per core, with short "
-                             "OpenMP spins; see GOMP_SPINCOUNT above)")
+    parser.add_argument("--threads", type=int, default=usable_cores(),
+                        help="torch threads, server and in process (default: the server's, one per usable core)")
     parser.add_argument("--calibration", choices=CALIBRATIONS,
                         help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # subcommand name -> module that defines `add_arguments(parser)` and `run(args)`; help text
@@ -23,8 +24,18 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def short_openmp_spins() -> None:
+    """Before torch loads (OpenMP reads it once): idle OpenMP threads spin briefly, then sleep. GNU
+    OpenMP's default of 300000 spins made every stage of a decision several times slower beside
+    another busy process (narrate 1.8 s -> 8-10 s at 2 threads on a 2-core machine beside a training
+    job); OMP_WAIT_POLICY=PASSIVE (no spinning) cures that but costs as much when the machine is quiet
+    (0.8 s -> 1.2-1.4 s); 10000 spins keeps both. An explicit GOMP_SPINCOUNT wins."""
+    os.environ.setdefault("GOMP_SPINCOUNT", "10000")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    short_openmp_spins()
     parser = argparse.ArgumentParser(prog="forewarn", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (_, help_text) in SUBCOMMANDS.items():

@@ -70,10 +70,9 @@ class Engine:
     def start(self, bundle) -> None:
         """Build the pipeline on a loaded bundle, warm it up, start the threads, turn ready. Blocking."""
         try:
-            if self.settings.torch_threads:
-                import torch
+            import torch
 
-                torch.set_num_threads(self.settings.torch_threads)
+            torch.set_num_threads(self.settings.cpu_threads())
             pipeline = Pipeline(bundle, self.settings)
             if self.settings.warmup:
                 t0 = time.perf_counter()

@@ -46,6 +46,7 @@ def service_info(engine, settings: Settings, bridge=None) -> dict:
         "auth": "bearer" if settings.api_key is not None else "none",
         "zenoh": bridge.status() if bridge is not None else None,
         "device": str(engine.pipeline.device),
+        "torch_threads": settings.cpu_threads(),
         "versions": {"python": platform.python_version(), "torch": _version("torch"),
                      "transformers": _version("transformers"), "forewarn": _version("forewarn") or __version__},
     }

@@ -3,6 +3,8 @@ FOREWARN_ZENOH_LISTEN='["tcp/0.0.0.0:7447"]'); `forewarn serve` flags override t
 
 from __future__ import annotations
 
+import math
+import os
 import re
 import socket
 import uuid
@@ -20,6 +22,22 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 _KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")  # a zenoh key-expression chunk without wildcards
 
 
+def usable_cores(cgroup: Path = Path("/sys/fs/cgroup")) -> int:
+    """The cores this process may use: its CPU affinity, capped by a cgroup v2 CPU quota (a container's
+    CPU limit, e.g. a Kubernetes pod's)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    try:
+        quota, period = (cgroup / "cpu.max").read_text().split()[:2]
+        if quota != "max":
+            cores = min(cores, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):
+        pass
+    return cores
+
+
 def default_server_id() -> str:
     host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
     return f"{host}-{uuid.uuid4().hex[:6]}"
@@ -33,7 +51,10 @@ class Settings(ModelSettings):
     # model
     bundle: Path = Field(REPO_ROOT / "bundles" / "cup", description="model bundle directory")
     device: str | None = Field(None, description="torch device (cpu, cuda, cuda:1); default: cuda if present")
-    torch_threads: int | None = Field(None, ge=1, description="intra-op threads for torch on CPU")
+    torch_threads: int | None = Field(None, ge=1, description="intra-op threads for torch on CPU; default: "
+                                      "the usable cores (affinity, container CPU limit) / replicas_per_host")
+    replicas_per_host: int = Field(1, ge=1, description="replicas sharing this machine's cores (the default "
+                                   "torch_threads divides the cores among them, so that none oversubscribes)")
 
     # HTTP
     host: str = "0.0.0.0"
@@ -99,6 +120,9 @@ class Settings(ModelSettings):
         if not _KEY_CHUNK.match(v) or v == "any":
             raise ValueError("server_id must be one chunk of letters, digits, '_', '-', '.' and not 'any'")
         return v
+
+    def cpu_threads(self) -> int:
+        return self.torch_threads or max(1, usable_cores() // self.replicas_per_host)
 
     def steer_options(self) -> SteerOptions:
         return SteerOptions(abstain_threshold=self.abstain_threshold, aggregation_seed=self.aggregation_seed,

@@ -80,7 +80,7 @@ def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free
     try:
         wait_ready(url, 90, lambda: None if proc.poll() is None else proc.communicate()[1][-2000:])
         info = httpx.get(f"{url}/info").json()
-        assert info["server_id"] == "proc-1" and info["zenoh"]["state"] == "open"
+        assert info["server_id"] == "proc-1" and info["zenoh"]["state"] == "open" and info["torch_threads"] == 1
         synth = __import__("forewarn_client.cli", fromlist=["synth_requests"]).synth_requests(info, 1, 24, "t", 0)
         body = codec.encode_msgpack(synth[0])
         answers: list[httpx.Response] = []
@@ -129,3 +129,29 @@ def test_a_bundle_that_fails_to_load_keeps_liveness_and_reports_why(serve_app, t
                    headers={"Content-Type": codec.MSGPACK})
     assert r.status_code == 503 and r.json()["type"].endswith("model-unavailable")
     assert httpx.get(f"{srv.url}/healthz").status_code == 200
+
+
+def test_default_torch_threads_share_the_usable_cores_among_replicas(tmp_path):
+    from service.settings import Settings, usable_cores
+
+    affinity = len(os.sched_getaffinity(0))
+    assert usable_cores(tmp_path) == affinity  # no cgroup quota file: the affinity
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert usable_cores(tmp_path) == affinity
+    (tmp_path / "cpu.max").write_text("50000 100000\n")  # a container limited to half a core
+    assert usable_cores(tmp_path) == 1
+    cores = usable_cores()
+    assert Settings().cpu_threads() == cores
+    assert Settings(replicas_per_host=2).cpu_threads() == max(1, cores // 2)
+    assert Settings(replicas_per_host=64).cpu_threads() == 1
+    assert Settings(torch_threads=3, replicas_per_host=2).cpu_threads() == 3
+
+
+def test_the_forewarn_command_keeps_openmp_spins_short_unless_told_otherwise():
+    code = "import os, service.cli as c; c.short_openmp_spins(); print(os.environ['GOMP_SPINCOUNT'])"
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    for given, expected in ((None, "10000"), ("0", "0")):
+        run_env = env if given is None else {**env, "GOMP_SPINCOUNT": given}
+        out = subprocess.run([sys.executable, "-c", code], env=run_env, capture_output=True, text=True, check=True,
+                             cwd=REPO)
+        assert out.stdout.strip() == expected
