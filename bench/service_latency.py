@@ -46,7 +46,7 @@ import torch  # noqa: E402
 from forewarn_client import Client  # noqa: E402
 
 from bench.harness import REPO, ServerProcess  # noqa: E402
-from models.aggregate import aggregate_plans  # noqa: E402
+from models.aggregate import aggregate_plans, standardize  # noqa: E402
 from models.lm_runtime import RuntimeMemory  # noqa: E402
 from models.options import DEFAULT_K  # noqa: E402
 from models.steering import imagine, steer  # noqa: E402
@@ -438,20 +438,38 @@ def main() -> int:
         "service_pipeline_inprocess": base_total / results["service_pipeline_inprocess_ms"]["total"]["median"],
         **{name: base_total / t["end_to_end_ms"]["median"] for name, t in transports.items()}}
 
-    t0 = time.perf_counter()
-    labels = [aggregate_plans(body["plans"], DEFAULT_K)[1] for _ in range(5)][0]
-    results["aggregation_ms"] = {"ours": (time.perf_counter() - t0) / 5 * 1000}
-    if not args.no_tslearn:
+    results["aggregation"] = {"synthetic (6 modes)": aggregation_vs_tslearn([body["plans"]], args.no_tslearn)}
+    return write_results(args, results, bundle, options)
+
+
+def aggregation_vs_tslearn(plan_sets: list[np.ndarray], skip_tslearn: bool = False) -> dict:
+    """Ours (median of 3 runs per plan set) against tslearn's TimeSeriesKMeans(metric="dtw") on the
+    same standardised plans (the same clustering problem: ours standardises first), and the ARI
+    between the two clusterings (both are k-means: different seedings may end in different optima)."""
+    ours, ref_ms, ari = [], [], []
+    for plans in plan_sets:
+        runs = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            labels = aggregate_plans(plans, DEFAULT_K)[1]
+            runs.append((time.perf_counter() - t0) * 1000)
+        ours.append(float(np.median(runs)))
+        if skip_tslearn:
+            continue
         from sklearn.metrics import adjusted_rand_score
         from tslearn.clustering import TimeSeriesKMeans
 
-        TimeSeriesKMeans(n_clusters=2, metric="dtw", max_iter=1).fit(body["plans"][:4, :8])  # JIT compile
+        z = standardize(plans).astype(np.float32)
+        TimeSeriesKMeans(n_clusters=2, metric="dtw", max_iter=1).fit(z[:4, :8])  # JIT compile
         t0 = time.perf_counter()
-        ref = TimeSeriesKMeans(n_clusters=DEFAULT_K, metric="dtw", random_state=0).fit(body["plans"]).labels_
-        results["aggregation_ms"]["tslearn"] = (time.perf_counter() - t0) * 1000
-        results["aggregation_ms"]["ari_vs_tslearn"] = float(adjusted_rand_score(ref, labels))
-
-    return write_results(args, results, bundle, options)
+        ref = TimeSeriesKMeans(n_clusters=DEFAULT_K, metric="dtw", random_state=0).fit(z).labels_
+        ref_ms.append((time.perf_counter() - t0) * 1000)
+        ari.append(float(adjusted_rand_score(ref, labels)))
+    out = {"plan_sets": len(plan_sets), "n": int(plan_sets[0].shape[0]), "ours_ms": float(np.median(ours))}
+    if ref_ms:
+        out.update(tslearn_ms=float(np.median(ref_ms)), speedup=float(np.median(ref_ms) / np.median(ours)),
+                   ari_mean=float(np.mean(ari)), ari_min=float(np.min(ari)))
+    return out
 
 
 def write_results(args, results: dict, bundle, options=None) -> int:
@@ -462,6 +480,10 @@ def write_results(args, results: dict, bundle, options=None) -> int:
         requests, source = fixed_requests(bundle, args.candidates)
         print(f"  decoding candidates on {len(requests)} fixed requests ({source}) ...", flush=True)
         results["decoding_candidates"] = {"requests": source, "rows": decoding_candidates(bundle, requests, options)}
+        if "aggregation" in results:
+            print(f"  aggregation of {min(10, len(requests))} fixed requests' plans ...", flush=True)
+            results["aggregation"][source] = aggregation_vs_tslearn([r["plans"] for r in requests[:10]],
+                                                                    args.no_tslearn)
     md = report_markdown(results)
     print("\n" + md)
     name = results["bundle_id"].split("@")[0] + (f"-{args.calibration}" if args.calibration else "")
@@ -530,13 +552,14 @@ def report_markdown(r: dict) -> str:
                        + f" | {row['identical_narrations']}/{n} ({row['identical_narration_count']}/"
                          f"{row['narrations_compared']} texts) | {row['identical_choices']}/{n} |")
         out += [""]
-    if "aggregation_ms" in r:
-        a = r["aggregation_ms"]
-        line = f"Aggregation of N={r['n']}: ours {a['ours']:.1f} ms"
-        if "tslearn" in a:
-            line += (f", tslearn {a['tslearn']:.0f} ms ({a['tslearn'] / a['ours']:.0f}x), "
-                     f"ARI vs tslearn {a['ari_vs_tslearn']:.3f}")
-        out += [line + "."]
+    if "aggregation" in r:
+        out += ["## Aggregation of N=100 into K=6 (median ms per plan set; tslearn on the same standardised plans)",
+                "", "| plans | sets | ours | tslearn | speed-up | ARI mean (min) |", "|---|---|---|---|---|---|"]
+        for name, a in r["aggregation"].items():
+            ref = (f"{a['tslearn_ms']:.0f} | {a['speedup']:.0f}x | {a['ari_mean']:.3f} ({a['ari_min']:.3f})"
+                   if "tslearn_ms" in a else "- | - | -")
+            out.append(f"| {name} | {a['plan_sets']} | {a['ours_ms']:.1f} | {ref} |")
+        out += [""]
     return "\n".join(out).rstrip() + "\n"
 
 

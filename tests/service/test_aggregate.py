@@ -10,7 +10,7 @@ from tslearn.barycenters import dtw_barycenter_averaging
 from tslearn.clustering import TimeSeriesKMeans
 from tslearn.metrics import cdist_dtw
 
-from models.aggregate import _dba_step, aggregate_plans, dtw_distance, dtw_kmeans
+from models.aggregate import _dba_step, aggregate_plans, dtw_distance, dtw_kmeans, pool_time, standardize
 
 
 @pytest.mark.parametrize("n, t, k, s", [(7, 20, 3, 20), (5, 15, 2, 11), (4, 9, 3, 1), (2, 1, 2, 5)])
@@ -34,6 +34,18 @@ def test_clusters_agree_with_tslearn_timeserieskmeans(rng, make):
     ref = TimeSeriesKMeans(n_clusters=4, metric="dtw", random_state=0, max_iter=10).fit(plans).labels_
     assert adjusted_rand_score(ref, labels) >= 0.9
     assert adjusted_rand_score(truth, labels) >= 0.9
+
+
+def test_plans_are_clustered_at_a_coarser_time_step_with_the_same_clusters(rng, make):
+    x = np.arange(2 * 10 * 1, dtype=np.float32).reshape(2, 10, 1)
+    pooled = pool_time(x, 4)  # f = 2: five windows of two steps
+    np.testing.assert_allclose(pooled[0, :, 0], [0.5, 2.5, 4.5, 6.5, 8.5])
+    np.testing.assert_allclose(pool_time(x, 3)[0, :, 0], [1, 4, 7, 9])  # f = 3, the last step repeated
+    assert pool_time(x, 16) is x
+    plans, truth = make.plans(rng, n=60, modes=4, t=64)
+    full = dtw_kmeans(standardize(plans), 4, seed=0)[0]
+    _, labels = aggregate_plans(plans, 4, seed=0)  # at CLUSTER_STEPS
+    assert adjusted_rand_score(full, labels) >= 0.95 and adjusted_rand_score(truth, labels) >= 0.95
 
 
 def test_modes_are_member_plans_or_averages_largest_cluster_first(rng, make):
