@@ -47,6 +47,7 @@ from forewarn_client import Client  # noqa: E402
 
 from bench.harness import REPO, ServerProcess  # noqa: E402
 from models.aggregate import aggregate_plans, standardize  # noqa: E402
+from models.backbone import serving_dtype  # noqa: E402
 from models.lm_runtime import RuntimeMemory  # noqa: E402
 from models.options import DEFAULT_K  # noqa: E402
 from models.steering import imagine, steer  # noqa: E402
@@ -198,6 +199,7 @@ def reasoning_pick(bundle, task: str, narrations: list[str], max_new_tokens: int
 
 # the LM runtime's switches, all off: plain greedy decoding, every prefix and pass computed
 PLAIN = {"speculative": False, "cache_prefix": False, "cache_scores": False}
+ALL_ON = {"speculative": True, "cache_prefix": True, "cache_scores": True}  # the runtime's defaults
 
 
 @contextmanager
@@ -271,12 +273,13 @@ def competing_load(threads: int):
 # ---------------------------------------------------------------- LM runtime candidates on fixed requests
 
 # name -> LatentLM switches; the first row is the reference the others are compared with
-DECODING_CANDIDATES = {
-    "plain greedy, prefix recomputed, every pass computed (before)": PLAIN,
-    "prefix KV kept from load": {**PLAIN, "cache_prefix": True},
-    "repeated label scoring answered from memory": {**PLAIN, "cache_scores": True},
-    "speculative (own n-gram drafts)": {**PLAIN, "speculative": True},
-    "all three (default)": {"speculative": True, "cache_prefix": True, "cache_scores": True},
+DECODING_CANDIDATES = {  # name -> (runtime switches, LM dtype)
+    "plain greedy, prefix recomputed, every pass computed, fp32 (before)": (PLAIN, "float32"),
+    "prefix KV kept from load": ({**PLAIN, "cache_prefix": True}, "float32"),
+    "repeated label scoring answered from memory": ({**PLAIN, "cache_scores": True}, "float32"),
+    "speculative (own n-gram drafts)": ({**PLAIN, "speculative": True}, "float32"),
+    "all three, fp32": (ALL_ON, "float32"),
+    "all three, bf16 weights (the default where bf16 is native)": (ALL_ON, "bfloat16"),
 }
 
 
@@ -316,31 +319,42 @@ def fixed_requests(bundle, n: int, seed: int = 123) -> tuple[list[dict], str]:
     return out, f"simulator {task} (seeded resets, base-policy plans), {len(descriptions)} task descriptions"
 
 
-def decoding_candidates(bundle, requests: list[dict], options) -> dict:
-    """Every candidate on every request, in turn per request (so all see the same machine load). Each
-    keeps its own runtime memory (draft table, prefix KV, remembered label scores), empty at the first
-    request and filled by the requests before, as in a server since its start."""
+def decoding_candidates(bundles: dict[str, object], requests: list[dict], options) -> dict:
+    """Every candidate on every request, in turn per request (so all see the same machine load), on
+    the bundle loaded in the candidate's LM dtype. Each keeps its own runtime memory (draft table,
+    prefix KV, remembered label scores), empty at the first request and filled by the requests
+    before, as in a server since its start. Besides identical texts, a narration counts as the same
+    outcome when it names the same category as the reference's (training.evaluate's matcher, which
+    narration GT accuracy uses: accuracy cannot move by more than the share of changed categories)."""
+    from training.evaluate import narration_category
+
     memories = {name: RuntimeMemory() for name in DECODING_CANDIDATES}  # no row profits from another's work
     runs = {name: [] for name in DECODING_CANDIDATES}
     for body in requests:
-        for name, switches in DECODING_CANDIDATES.items():
+        for name, (switches, dtype) in DECODING_CANDIDATES.items():
+            bundle = bundles[dtype]
             with lm_runtime(bundle.lm, switches, memories[name]):
                 t0 = time.perf_counter()
                 d = steer(bundle, body["observation"], body["plans"], body["task"], body["k"], options)
             runs[name].append({"stage_ms": {**d.stage_ms, "total": (time.perf_counter() - t0) * 1000},
                                "narrations": [c.narration for c in d.candidates], "chosen": d.chosen})
+    task = next(iter(bundles.values())).manifest["name"].split("-")[0]
+    phase = {"cup": "grasp", "fork": "pick"}.get(task)
+
+    def category(text: str):
+        return narration_category(task, phase, text) if phase else text
+
     reference = runs[next(iter(DECODING_CANDIDATES))]
     out = {}
     for name, rs in runs.items():
-        same_text = [r["narrations"] == ref["narrations"] for r, ref in zip(rs, reference, strict=True)]
-        same_choice = [r["chosen"] == ref["chosen"] for r, ref in zip(rs, reference, strict=True)]
+        both = list(zip(rs, reference, strict=True))
+        pairs = [(a, b) for r, ref in both for a, b in zip(r["narrations"], ref["narrations"], strict=True)]
         out[name] = {"stage_ms": {s: stats([r["stage_ms"][s] for r in rs]) for s in STAGES if s != "queue"},
-                     "identical_narrations": int(sum(same_text)), "identical_choices": int(sum(same_choice)),
-                     "narrations_compared": int(sum(len(r["narrations"]) for r in rs)),
-                     "identical_narration_count": int(sum(a == b for r, ref in zip(rs, reference, strict=True)
-                                                          for a, b in zip(r["narrations"], ref["narrations"],
-                                                                          strict=True))),
-                     "requests": len(rs)}
+                     "identical_narrations": sum(r["narrations"] == ref["narrations"] for r, ref in both),
+                     "identical_choices": sum(r["chosen"] == ref["chosen"] for r, ref in both),
+                     "narrations_compared": len(pairs), "identical_narration_count": sum(a == b for a, b in pairs),
+                     "same_category_count": sum(category(a) == category(b) for a, b in pairs),
+                     "changed": [[b, a] for a, b in pairs if a != b][:10], "requests": len(rs)}
     return out
 
 
@@ -375,19 +389,19 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     concurrency = [int(c) for c in args.concurrency.split(",")]
 
-    from models.bundle import Bundle
     from service.settings import Settings
 
     bundle_path, origin = pick_bundle(args)
     print(f"bundle: {bundle_path} ({origin}); torch threads {args.threads}; N={args.n} -> K={DEFAULT_K}", flush=True)
     results: dict = {"bundle": str(bundle_path), "bundle_origin": origin, "n": args.n, "k": DEFAULT_K,
                      "torch_threads": args.threads, "cpu_count": os.cpu_count(), "python": platform.python_version(),
-                     "torch": torch.__version__, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                     "torch": torch.__version__, "lm_dtype_default": str(serving_dtype("auto", "cpu")),
+                     "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                      "openmp_env": {k: os.environ[k] for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
                                     if k in os.environ},
                      "load_average_at_start": os.getloadavg()[0]}
     if args.only_candidates:
-        bundle = Bundle.load(bundle_path, device="cpu")
+        bundle = load_bundle(bundle_path, "auto")
         results["bundle_id"] = bundle.bundle_id
         return write_results(args, results, bundle)
     t0 = time.perf_counter()
@@ -423,7 +437,7 @@ def main() -> int:
         server.stop()
 
     print(f"  baseline (paper-style) x{args.baseline_reps} and the service pipeline in process ...", flush=True)
-    bundle = Bundle.load(bundle_path, device="cpu")
+    bundle = load_bundle(bundle_path, "auto")  # as the server loads it
     options = Settings(zenoh=False, choice_calibration=args.calibration).steer_options()  # as the server ran
     steer_inprocess(bundle, body, options)  # warm-up: lazy initialisation out of the timings
     paper, ours = [], []
@@ -440,6 +454,12 @@ def main() -> int:
 
     results["aggregation"] = {"synthetic (6 modes)": aggregation_vs_tslearn([body["plans"]], args.no_tslearn)}
     return write_results(args, results, bundle, options)
+
+
+def load_bundle(path, lm_dtype: str):
+    from models.bundle import Bundle
+
+    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"))
 
 
 def aggregation_vs_tslearn(plan_sets: list[np.ndarray], skip_tslearn: bool = False) -> dict:
@@ -479,7 +499,10 @@ def write_results(args, results: dict, bundle, options=None) -> int:
         options = options or Settings(zenoh=False, choice_calibration=args.calibration).steer_options()
         requests, source = fixed_requests(bundle, args.candidates)
         print(f"  decoding candidates on {len(requests)} fixed requests ({source}) ...", flush=True)
-        results["decoding_candidates"] = {"requests": source, "rows": decoding_candidates(bundle, requests, options)}
+        bundles = {str(bundle.lm.dtype).removeprefix("torch."): bundle}
+        for dtype in {d for _, d in DECODING_CANDIDATES.values()} - set(bundles):
+            bundles[dtype] = load_bundle(bundle.path, dtype)
+        results["decoding_candidates"] = {"requests": source, "rows": decoding_candidates(bundles, requests, options)}
         if "aggregation" in results:
             print(f"  aggregation of {min(10, len(requests))} fixed requests' plans ...", flush=True)
             results["aggregation"][source] = aggregation_vs_tslearn([r["plans"] for r in requests[:10]],
@@ -544,13 +567,19 @@ def report_markdown(r: dict) -> str:
         n = next(iter(rows.values()))["requests"]
         out += [f"## LM decoding candidates, in process, {n} fixed requests ({dc['requests']})", "",
                 "Median ms by stage; identical = the narrations (all K of a request) and the choice of the "
-                "first row, request by request.", "",
-                "| decoding | " + " | ".join(STAGES[1:]) + " | identical narrations | identical choices |",
-                "|---" * (len(STAGES) + 2) + "|"]
+                "first row, request by request; same outcome = narrations naming the first row's outcome "
+                "category (the matcher of narration GT accuracy).", "",
+                "| decoding | " + " | ".join(STAGES[1:]) + " | identical narrations | same outcome | "
+                "identical choices |", "|---" * (len(STAGES) + 3) + "|"]
         for name, row in rows.items():
             out.append(f"| {name} | " + " | ".join(ms(row["stage_ms"][s]["median"]) for s in STAGES[1:])
                        + f" | {row['identical_narrations']}/{n} ({row['identical_narration_count']}/"
-                         f"{row['narrations_compared']} texts) | {row['identical_choices']}/{n} |")
+                         f"{row['narrations_compared']} texts) | {row['same_category_count']}/"
+                         f"{row['narrations_compared']} | {row['identical_choices']}/{n} |")
+        changed = [c for row in rows.values() for c in row["changed"]]
+        if changed:
+            out += ["", "Changed narrations (first row's, then the candidate's):", ""]
+            out += [f"- {a!r} -> {b!r}" for a, b in changed[:10]]
         out += [""]
     if "aggregation" in r:
         out += ["## Aggregation of N=100 into K=6 (median ms per plan set; tslearn on the same standardised plans)",

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from models.settings import ModelSettings
+from models.settings import LM_DTYPES, ModelSettings
 
 DEFAULT_BACKBONE = "smollm2-135m-instruct"
 # built-in name -> (python package holding the GGUF, file name inside it)
@@ -38,6 +38,22 @@ def default_device() -> torch.device:
 
 def default_dtype(device: torch.device | str) -> torch.dtype:
     return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
+
+
+def bf16_is_fast(device: torch.device | str) -> bool:
+    """Whether bf16 matrix products run natively here: CUDA, or a CPU with AMX / AVX-512 BF16 (where
+    oneDNN runs a [96, 576] x [576, 1536] product 3.6x faster than in fp32 on one core). Elsewhere a
+    CPU emulates bf16 and runs slower than fp32."""
+    return torch.device(device).type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+def serving_dtype(name: str, device: torch.device | str) -> torch.dtype:
+    """The LM's dtype for inference: `auto` is bf16 where bf16_is_fast, else fp32."""
+    if name not in LM_DTYPES:
+        raise ValueError(f"lm_dtype: {name!r} is not one of {LM_DTYPES}")
+    if name == "auto":
+        return torch.bfloat16 if bf16_is_fast(device) else torch.float32
+    return getattr(torch, name)
 
 
 def gguf_path(name: str = DEFAULT_BACKBONE) -> Path:
@@ -120,14 +136,15 @@ def resolve_backbone(ref: str, base_dir: Path | None = None, cache: Path | None 
 
 
 def load_backbone(ref: str = DEFAULT_BACKBONE, device: torch.device | str | None = None,
-                  base_dir: Path | None = None, cache: Path | None = None):
-    """(model, tokenizer) for a backbone reference, in bf16 on CUDA and fp32 on CPU, in eval mode."""
+                  base_dir: Path | None = None, cache: Path | None = None, dtype: torch.dtype | None = None):
+    """(model, tokenizer) for a backbone reference, in eval mode and `dtype` (default: bf16 on CUDA,
+    fp32 on CPU, as training wants)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     path = resolve_backbone(ref, base_dir, cache)
     device = torch.device(device) if device is not None else default_device()
     tokenizer = AutoTokenizer.from_pretrained(path)
-    model = AutoModelForCausalLM.from_pretrained(path, dtype=default_dtype(device)).to(device).eval()
+    model = AutoModelForCausalLM.from_pretrained(path, dtype=dtype or default_dtype(device)).to(device).eval()
     if tokenizer.pad_token_id is None:
         tokenizer.pad_token = tokenizer.eos_token
     return model, tokenizer

@@ -240,10 +240,11 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: Mapping | None = None,
-             merge: bool = False, cache: Path | None = None) -> Bundle:
+             merge: bool = False, cache: Path | None = None, lm_dtype: torch.dtype | None = None) -> Bundle:
         """Load and check a bundle. `verifier` (JSON, as in bundle.json) overrides the manifest's
         (VerifierSpec.overridden); `merge` folds the narrator LoRA into the backbone (only when the
-        verifier does not need the unmodified backbone); `cache` holds converted built-in backbones."""
+        verifier does not need the unmodified backbone); `cache` holds converted built-in backbones;
+        `lm_dtype` is the LM's (default: load_backbone's)."""
         path = Path(path)
         device = torch.device(device) if device is not None else default_device()
         manifest = cls.read_manifest(path)
@@ -258,7 +259,7 @@ class Bundle:
             raise BundleError(f"{path}: the world model's latent_dim is {wm_cfg.latent_dim} but the projector "
                               f"takes {in_dim}-dim latents; they were not trained together")
         world_model = WorldModel.from_files(path / wm_spec["weights"], path / wm_spec["config_file"], device)
-        model, tokenizer = load_backbone(lm_spec["backbone"], device, base_dir=path, cache=cache)
+        model, tokenizer = load_backbone(lm_spec["backbone"], device, base_dir=path, cache=cache, dtype=lm_dtype)
         hidden = model.get_input_embeddings().embedding_dim
         if out_dim != hidden:
             raise BundleError(f"{path}: the projector writes {out_dim}-dim embeddings but the backbone "

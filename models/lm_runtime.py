@@ -337,6 +337,10 @@ class LatentLM(nn.Module):
     def device(self) -> torch.device:
         return self.projector.weight.device
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.projector.weight.dtype
+
     # ---------------------------------------------------------------- prompts
     def render(self, user: str, answer_prefix: str = "") -> str:
         messages = [{"role": "system", "content": self.prompts["system"]}, {"role": "user", "content": user}]

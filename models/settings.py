@@ -4,9 +4,12 @@ extend this class, so each variable is declared once. Importable without torch."
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LM_DTYPES = ("auto", "float32", "bfloat16")
 
 
 class ModelSettings(BaseSettings):
@@ -14,3 +17,5 @@ class ModelSettings(BaseSettings):
 
     cache: Path = Field(default_factory=lambda: Path.home() / ".cache" / "forewarn",
                         description="where built-in LM backbones are kept once converted")
+    lm_dtype: Literal[LM_DTYPES] = Field("auto", description="the LM's dtype when serving: auto is bfloat16 on CUDA "
+                                         "and on CPUs with native bf16 (AMX, AVX-512 BF16), else float32")

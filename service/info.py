@@ -36,6 +36,7 @@ def service_info(engine, settings: Settings, bridge=None) -> dict:
         "latent": {"dim": spec.latent_dim, "stoch": wm.cfg.stoch_flat, "deter": wm.cfg.deter,
                    "n_states": spec.n_latents},
         "lm": {"backbone": lm.get("backbone"), "hidden_size": lm.get("hidden_size"),
+               "dtype": str(engine.pipeline.bundle.lm.dtype).removeprefix("torch."),
                "verifier": m.get("verifier", {}).get("kind"),
                "choice_calibration": engine.pipeline.calibration([settings.default_k])},
         "abstain_threshold": settings.abstain_threshold,

@@ -32,6 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from models.backbone import bf16_is_fast
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
@@ -57,12 +58,6 @@ class Trainable(nn.Module):
         with torch.no_grad():
             for k, v in state.items():
                 self.params[k].copy_(v)
-
-
-def bf16_matmul(device: str) -> bool:
-    """Whether bf16 matrix products are fast here: CUDA, or a CPU with AMX / AVX-512 bf16 (about 2x a
-    training step of fp32 on one core)."""
-    return torch.device(device).type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 class CrossEncoderRecipe:
@@ -183,7 +178,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     if precision not in PRECISIONS:
         raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
     if precision == "auto":
-        precision = "bf16" if bf16_matmul(device) else "fp32"
+        precision = "bf16" if bf16_is_fast(device) else "fp32"  # a step 1.9x faster on one AMX core
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)

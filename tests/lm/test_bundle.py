@@ -143,3 +143,20 @@ def test_adapter_configs_name_the_backbone_not_a_local_path(tiny_bundle):
     for adapter in ("adapter", "verifier_adapter"):
         cfg = json.loads((tiny_bundle / adapter / "adapter_config.json").read_text())
         assert "/" not in (cfg.get("base_model_name_or_path") or ""), cfg["base_model_name_or_path"]
+
+
+def test_a_bundle_serves_its_lm_in_bf16_where_asked_and_auto_picks_by_the_hardware(tiny_bundle, tiny):
+    from models.backbone import bf16_is_fast, serving_dtype
+
+    b = Bundle.load(tiny_bundle, device="cpu", lm_dtype=torch.bfloat16)
+    assert b.lm.dtype == torch.bfloat16 and next(b.lm.model.parameters()).dtype == torch.bfloat16
+    assert b.world_model.device.type == "cpu" and tiny.lm.dtype == torch.float32  # training's default
+    latents = torch.randn(3, b.lm.n_latents, b.world_model.cfg.latent_dim)
+    texts = b.narrator.narrate(latents, max_new_tokens=6)  # world-model latents arrive in fp32
+    assert len(texts) == 3 and all(isinstance(t, str) for t in texts)
+    p = b.verifier.judge("pick up the cup by the handle", ["the robot lifts the cup", "the robot waits"])
+    assert p.dtype == torch.float32 and ((p > 0) & (p < 1)).all()
+    assert serving_dtype("auto", "cpu") == (torch.bfloat16 if bf16_is_fast("cpu") else torch.float32)
+    assert serving_dtype("float32", "cuda") == torch.float32
+    with pytest.raises(ValueError, match="lm_dtype"):
+        serving_dtype("int8", "cpu")
