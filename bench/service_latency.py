@@ -273,13 +273,14 @@ def competing_load(threads: int):
 # ---------------------------------------------------------------- LM runtime candidates on fixed requests
 
 # name -> LatentLM switches; the first row is the reference the others are compared with
-DECODING_CANDIDATES = {  # name -> (runtime switches, LM dtype)
-    "plain greedy, prefix recomputed, every pass computed, fp32 (before)": (PLAIN, "float32"),
-    "prefix KV kept from load": ({**PLAIN, "cache_prefix": True}, "float32"),
-    "repeated label scoring answered from memory": ({**PLAIN, "cache_scores": True}, "float32"),
-    "speculative (own n-gram drafts)": ({**PLAIN, "speculative": True}, "float32"),
-    "all three, fp32": (ALL_ON, "float32"),
-    "all three, bf16 weights (the default where bf16 is native)": (ALL_ON, "bfloat16"),
+DECODING_CANDIDATES = {  # name -> (runtime switches, how the bundle is loaded: LM dtype, narrator merged)
+    "plain greedy, prefix recomputed, every pass computed, fp32 (before)": (PLAIN, ("float32", False)),
+    "prefix KV kept from load": ({**PLAIN, "cache_prefix": True}, ("float32", False)),
+    "repeated label scoring answered from memory": ({**PLAIN, "cache_scores": True}, ("float32", False)),
+    "speculative (own n-gram drafts)": ({**PLAIN, "speculative": True}, ("float32", False)),
+    "all three, fp32": (ALL_ON, ("float32", False)),
+    "all three, fp32, narrator merged (the default without native bf16)": (ALL_ON, ("float32", True)),
+    "all three, bf16, narrator merged (the default with native bf16)": (ALL_ON, ("bfloat16", True)),
 }
 
 
@@ -319,9 +320,9 @@ def fixed_requests(bundle, n: int, seed: int = 123) -> tuple[list[dict], str]:
     return out, f"simulator {task} (seeded resets, base-policy plans), {len(descriptions)} task descriptions"
 
 
-def decoding_candidates(bundles: dict[str, object], requests: list[dict], options) -> dict:
+def decoding_candidates(bundles: dict[tuple, object], requests: list[dict], options) -> dict:
     """Every candidate on every request, in turn per request (so all see the same machine load), on
-    the bundle loaded in the candidate's LM dtype. Each keeps its own runtime memory (draft table,
+    the bundle loaded as the candidate says (LM dtype, narrator merged). Each keeps its own runtime memory (draft table,
     prefix KV, remembered label scores), empty at the first request and filled by the requests
     before, as in a server since its start. Besides identical texts, a narration counts as the same
     outcome when it names the same category as the reference's (training.evaluate's matcher, which
@@ -331,8 +332,8 @@ def decoding_candidates(bundles: dict[str, object], requests: list[dict], option
     memories = {name: RuntimeMemory() for name in DECODING_CANDIDATES}  # no row profits from another's work
     runs = {name: [] for name in DECODING_CANDIDATES}
     for body in requests:
-        for name, (switches, dtype) in DECODING_CANDIDATES.items():
-            bundle = bundles[dtype]
+        for name, (switches, loading) in DECODING_CANDIDATES.items():
+            bundle = bundles[loading]
             with lm_runtime(bundle.lm, switches, memories[name]):
                 t0 = time.perf_counter()
                 d = steer(bundle, body["observation"], body["plans"], body["task"], body["k"], options)
@@ -401,7 +402,7 @@ def main() -> int:
                                     if k in os.environ},
                      "load_average_at_start": os.getloadavg()[0]}
     if args.only_candidates:
-        bundle = load_bundle(bundle_path, "auto")
+        bundle = load_bundle(bundle_path)
         results["bundle_id"] = bundle.bundle_id
         return write_results(args, results, bundle)
     t0 = time.perf_counter()
@@ -437,7 +438,7 @@ def main() -> int:
         server.stop()
 
     print(f"  baseline (paper-style) x{args.baseline_reps} and the service pipeline in process ...", flush=True)
-    bundle = load_bundle(bundle_path, "auto")  # as the server loads it
+    bundle = load_bundle(bundle_path)  # as the server loads it
     options = Settings(zenoh=False, choice_calibration=args.calibration).steer_options()  # as the server ran
     steer_inprocess(bundle, body, options)  # warm-up: lazy initialisation out of the timings
     paper, ours = [], []
@@ -456,10 +457,12 @@ def main() -> int:
     return write_results(args, results, bundle, options)
 
 
-def load_bundle(path, lm_dtype: str):
+def load_bundle(path, lm_dtype: str = "auto", merge: bool | None = None):
+    """On the CPU, as `forewarn serve` loads it by default (LM dtype auto, narrator merged where the
+    verifier allows)."""
     from models.bundle import Bundle
 
-    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"))
+    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"), merge=merge)
 
 
 def aggregation_vs_tslearn(plan_sets: list[np.ndarray], skip_tslearn: bool = False) -> dict:
@@ -499,9 +502,9 @@ def write_results(args, results: dict, bundle, options=None) -> int:
         options = options or Settings(zenoh=False, choice_calibration=args.calibration).steer_options()
         requests, source = fixed_requests(bundle, args.candidates)
         print(f"  decoding candidates on {len(requests)} fixed requests ({source}) ...", flush=True)
-        bundles = {str(bundle.lm.dtype).removeprefix("torch."): bundle}
-        for dtype in {d for _, d in DECODING_CANDIDATES.values()} - set(bundles):
-            bundles[dtype] = load_bundle(bundle.path, dtype)
+        bundles = {(str(bundle.lm.dtype).removeprefix("torch."), bundle.lm.merged): bundle}
+        for dtype, merge in {d for _, d in DECODING_CANDIDATES.values()} - set(bundles):
+            bundles[dtype, merge] = load_bundle(bundle.path, dtype, merge)
         results["decoding_candidates"] = {"requests": source, "rows": decoding_candidates(bundles, requests, options)}
         if "aggregation" in results:
             print(f"  aggregation of {min(10, len(requests))} fixed requests' plans ...", flush=True)

@@ -240,11 +240,11 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None, verifier: Mapping | None = None,
-             merge: bool = False, cache: Path | None = None, lm_dtype: torch.dtype | None = None) -> Bundle:
+             merge: bool | None = False, cache: Path | None = None, lm_dtype: torch.dtype | None = None) -> Bundle:
         """Load and check a bundle. `verifier` (JSON, as in bundle.json) overrides the manifest's
         (VerifierSpec.overridden); `merge` folds the narrator LoRA into the backbone (only when the
-        verifier does not need the unmodified backbone); `cache` holds converted built-in backbones;
-        `lm_dtype` is the LM's (default: load_backbone's)."""
+        verifier does not need the unmodified backbone; None: whenever it does not); `cache` holds
+        converted built-in backbones; `lm_dtype` is the LM's (default: load_backbone's)."""
         path = Path(path)
         device = torch.device(device) if device is not None else default_device()
         manifest = cls.read_manifest(path)
@@ -271,6 +271,8 @@ class Bundle:
             chosen = build_verifier(spec, VerifierContext(lm, path, manifest))
         except VerifierSpecError as e:
             raise BundleError(str(e)) from None
+        if merge is None:
+            merge = not chosen.reads_backbone
         if merge:
             if chosen.reads_backbone:
                 raise BundleError(f"verifier: cannot merge the narrator while the verifier is {spec.kind!r}")

@@ -244,6 +244,7 @@ class LatentLM(nn.Module):
                  lora: LoraSettings | None = None):
         super().__init__()
         self.model, self.tokenizer = model, tokenizer  # model: a peft PeftModel, a merged or a bare backbone
+        self.merged = False  # the narrator folded into the backbone's weights (merge())
         self.latent_dim, self.n_latents = latent_dim, n_latents
         self.prompts = {**DEFAULT_PROMPTS, **(prompts or {})}
         self.lora = lora or LoraSettings()
@@ -332,6 +333,7 @@ class LatentLM(nn.Module):
         nothing else needs the unmodified backbone)."""
         self.model.set_adapter("narrator")
         self.model = self.model.merge_and_unload()
+        self.merged = True
 
     @property
     def device(self) -> torch.device:

@@ -19,3 +19,5 @@ class ModelSettings(BaseSettings):
                         description="where built-in LM backbones are kept once converted")
     lm_dtype: Literal[LM_DTYPES] = Field("auto", description="the LM's dtype when serving: auto is bfloat16 on CUDA "
                                          "and on CPUs with native bf16 (AMX, AVX-512 BF16), else float32")
+    merge_narrator: bool = Field(True, description="fold the narrator LoRA into the LM's weights when serving, "
+                                 "unless the verifier reads the bare backbone (a LoRA judge): 1.5x faster in bf16")

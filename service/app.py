@@ -336,7 +336,8 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
 
                 device = settings.device or default_device()
                 loaded = Bundle.load(settings.bundle, device=device, cache=settings.cache,
-                                     lm_dtype=serving_dtype(settings.lm_dtype, device))
+                                     lm_dtype=serving_dtype(settings.lm_dtype, device),
+                                     merge=None if settings.merge_narrator else False)
             engine.start(loaded)
         except Exception as e:
             if engine.state != "failed":

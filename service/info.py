@@ -37,6 +37,7 @@ def service_info(engine, settings: Settings, bridge=None) -> dict:
                    "n_states": spec.n_latents},
         "lm": {"backbone": lm.get("backbone"), "hidden_size": lm.get("hidden_size"),
                "dtype": str(engine.pipeline.bundle.lm.dtype).removeprefix("torch."),
+               "narrator_merged": engine.pipeline.bundle.lm.merged,
                "verifier": m.get("verifier", {}).get("kind"),
                "choice_calibration": engine.pipeline.calibration([settings.default_k])},
         "abstain_threshold": settings.abstain_threshold,

@@ -87,6 +87,9 @@ def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
     assert merged.narrator.narrate(latents, max_new_tokens=8) == plain.narrator.narrate(latents, max_new_tokens=8)
     with pytest.raises(ValueError, match="cannot merge"):
         Bundle.load(tiny_bundle, device="cpu", merge=True)  # its verifier adapter needs the unmerged backbone
+    # merge=None (the service's default): whenever the verifier allows it
+    assert Bundle.load(tiny_bundle, device="cpu", verifier={"kind": "narrator"}, merge=None).lm.merged
+    assert not Bundle.load(tiny_bundle, device="cpu", merge=None).lm.merged and not plain.lm.merged
 
 
 def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp_path):
