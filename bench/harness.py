@@ -21,6 +21,15 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 
 
+def load_bundle(path, lm_dtype: str = "auto", merge: bool | None = None):
+    """On the CPU, as `forewarn serve` loads it by default (LM dtype auto, narrator merged where the
+    verifier allows)."""
+    from models.backbone import serving_dtype
+    from models.bundle import Bundle
+
+    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"), merge=merge)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

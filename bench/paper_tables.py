@@ -17,7 +17,7 @@ import os
 import statistics
 from pathlib import Path
 
-from bench.harness import ServerProcess
+from bench.harness import ServerProcess, load_bundle
 from models.options import DEFAULT_K
 
 RESULTS = Path(__file__).parent / "results"
@@ -49,15 +49,24 @@ def steering(task: str, specs, choosers: dict[str, str], trials: int, service_tr
     return rows
 
 
+def _monitor_scores(pred: list[int], labels: list[int]) -> dict:
+    tp = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 1)
+    tn = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 0)
+    pos, neg = sum(labels), len(labels) - sum(labels)
+    return {"accuracy": (tp + tn) / len(labels), "tpr": tp / pos if pos else None, "tnr": tn / neg if neg else None}
+
+
 def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> list[dict]:
+    """Per spec: the monitor on the narrator's narrations of imagined latents (what the service sees),
+    and the verifier alone on the windows' ground-truth narrations (what it would say with a perfect
+    narrator), so that a miss can be put on the narrator or on the verifier."""
     import torch
 
-    from models.bundle import Bundle
     from sim.classifier_baseline import success_labels
     from training.data import load_episodes
     from training.vqa import build_vqa
 
-    bundle = Bundle.load(bundle_dir)
+    bundle = load_bundle(bundle_dir)  # as `forewarn serve` loads it
     split_seed = int(bundle.manifest.get("training", {}).get("seed", 0))
     test = build_vqa(data, bundle.world_model, seed=split_seed)["test"]
     episodes = {e.name: e for e in load_episodes(data, list(bundle.world_model.cfg.cameras))}
@@ -72,16 +81,15 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
             idx = seen.get(name, 0)
             labels.append(success_labels([episodes[name]], spec)[idx])
             seen[name] = idx + 1
-        p = torch.cat([bundle.verifier.judge(spec.description, narrations[i:i + 8])
-                       for i in range(0, len(narrations), 8)])
-        pred = (p >= threshold).long().tolist()
-        tp = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 1)
-        tn = sum(1 for a, b in zip(pred, labels, strict=True) if a == b == 0)
-        pos, neg = sum(labels), len(labels) - sum(labels)
-        rows.append({"spec": spec.name, "split": spec.split, "windows": len(labels), "positives": pos,
-                     "accuracy": (tp + tn) / len(labels), "tpr": tp / pos if pos else None,
-                     "tnr": tn / neg if neg else None})
-        print(f"monitor {spec.name:18} acc {rows[-1]['accuracy']:.2f} TPR {rows[-1]['tpr']} TNR {rows[-1]['tnr']}")
+        scores = {}
+        for source, texts in (("narrated", narrations), ("ground_truth", test.narrations)):
+            p = torch.cat([bundle.verifier.judge(spec.description, texts[i:i + 8]) for i in range(0, len(texts), 8)])
+            scores[source] = _monitor_scores((p >= threshold).long().tolist(), labels)
+        rows.append({"spec": spec.name, "split": spec.split, "windows": len(labels), "positives": sum(labels),
+                     **scores["narrated"], "ground_truth_narrations": scores["ground_truth"]})
+        g = scores["ground_truth"]
+        print(f"monitor {spec.name:18} acc {rows[-1]['accuracy']:.2f} TPR {rows[-1]['tpr']} TNR {rows[-1]['tnr']}; "
+              f"on ground-truth narrations acc {g['accuracy']:.2f} TPR {g['tpr']} TNR {g['tnr']}", flush=True)
     return rows
 
 
@@ -104,12 +112,15 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
             t = r["timings_ms_median"]
             out.append(f"\n{r['method']} on {r['spec']}: median of {r['decisions']} decisions, ms: "
                        + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
-    out += ["", "# failure monitor (held-out test episodes, narrations from imagined latents)", "",
-            "| spec | windows | positives | accuracy | TPR | TNR |", "|---|---|---|---|---|---|"]
+    out += ["", "# failure monitor (held-out test episodes; the narrator's narrations of imagined latents, and "
+            "beside them the verifier alone on the windows' ground-truth narrations)", "",
+            "| spec | windows | positives | accuracy | TPR | TNR | verifier alone: accuracy | TPR | TNR |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for r in monitor_rows:
         f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+        g = r.get("ground_truth_narrations") or {}
         out.append(f"| {r['spec']} ({r['split']}) | {r['windows']} | {r['positives']} | {f(r['accuracy'])} | "
-                   f"{f(r['tpr'])} | {f(r['tnr'])} |")
+                   f"{f(r['tpr'])} | {f(r['tnr'])} | {f(g.get('accuracy'))} | {f(g.get('tpr'))} | {f(g.get('tnr'))} |")
     return "\n".join(out) + "\n"
 
 

@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from forewarn_client import Client  # noqa: E402
 
-from bench.harness import REPO, ServerProcess  # noqa: E402
+from bench.harness import REPO, ServerProcess, load_bundle  # noqa: E402
 from models.aggregate import aggregate_plans, standardize  # noqa: E402
 from models.backbone import serving_dtype  # noqa: E402
 from models.lm_runtime import RuntimeMemory  # noqa: E402
@@ -455,14 +455,6 @@ def main() -> int:
 
     results["aggregation"] = {"synthetic (6 modes)": aggregation_vs_tslearn([body["plans"]], args.no_tslearn)}
     return write_results(args, results, bundle, options)
-
-
-def load_bundle(path, lm_dtype: str = "auto", merge: bool | None = None):
-    """On the CPU, as `forewarn serve` loads it by default (LM dtype auto, narrator merged where the
-    verifier allows)."""
-    from models.bundle import Bundle
-
-    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"), merge=merge)
 
 
 def aggregation_vs_tslearn(plan_sets: list[np.ndarray], skip_tslearn: bool = False) -> dict:
