@@ -106,6 +106,9 @@ def main() -> int:
     p.add_argument("--bundle-kind", nargs="*", default=[],
                    help="verifier kinds to override a bundle's with, one row each (e.g. verifier base)")
     p.add_argument("--cross-encoder", type=Path, nargs="*", default=[], help="train-cross-encoder verifier dirs")
+    p.add_argument("--openai", nargs="*", default=[], metavar="BASE_URL=MODEL",
+                   help="OpenAI-compatible chat endpoints, one row each (the first --bundle's prompts)")
+    p.add_argument("--openai-label", default="", help="what serves the endpoints, for the row's training column")
     p.add_argument("--n", type=int, default=96, help="corpus items per split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -120,6 +123,12 @@ def main() -> int:
             rows.append(row(f"{path.name}: {b.verifier_spec.kind}", b.verifier, {"training": "as shipped"}, args.n,
                             args.seed))
             del b
+    for target in args.openai:
+        base_url, _, model = target.partition("=")
+        b = Bundle.load(args.bundle[0], device="cpu", verifier={"kind": "openai", "base_url": base_url, "model": model})
+        rows.append(row(f"openai-compatible endpoint: {Path(model).name}", b.verifier,
+                        {"training": args.openai_label or "zero-shot"}, args.n, args.seed))
+        del b
     for path in args.cross_encoder:
         rows.append(row(f"cross-encoder {path.parent.name}", CrossEncoder.load(path),
                         {"training": _training_summary(record(path.parent))}, args.n, args.seed))
