@@ -56,6 +56,19 @@ def _monitor_scores(pred: list[int], labels: list[int]) -> dict:
     return {"accuracy": (tp + tn) / len(labels), "tpr": tp / pos if pos else None, "tnr": tn / neg if neg else None}
 
 
+def so_far(p_success: list[float], episodes: list[str]):
+    """A window's verdict on the behaviour so far, as its label is: the lowest p_success among its
+    episode's windows up to it (every phase must fulfil the task; a place narration does not say how
+    the fork was picked). Windows of one episode come in segment order."""
+    import torch
+
+    out, low = [], {}
+    for p, name in zip(p_success, episodes, strict=True):
+        low[name] = min(low.get(name, 1.0), p)
+        out.append(low[name])
+    return torch.tensor(out)
+
+
 def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> list[dict]:
     """Per spec: the monitor on the narrator's narrations of imagined latents (what the service sees),
     and the verifier alone on the windows' ground-truth narrations (what it would say with a perfect
@@ -84,7 +97,7 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
         scores = {}
         for source, texts in (("narrated", narrations), ("ground_truth", test.narrations)):
             p = torch.cat([bundle.verifier.judge(spec.description, texts[i:i + 8]) for i in range(0, len(texts), 8)])
-            scores[source] = _monitor_scores((p >= threshold).long().tolist(), labels)
+            scores[source] = _monitor_scores((so_far(p.tolist(), test.episodes) >= threshold).long().tolist(), labels)
         rows.append({"spec": spec.name, "split": spec.split, "windows": len(labels), "positives": sum(labels),
                      **scores["narrated"], "ground_truth_narrations": scores["ground_truth"]})
         g = scores["ground_truth"]

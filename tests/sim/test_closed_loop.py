@@ -98,3 +98,11 @@ def test_cli_render_writes_a_png_strip_of_both_cameras(tmp_path, capsys):
     assert "rim" in capsys.readouterr().out
     img = matplotlib.image.imread(out)
     assert img.shape[:2] == (2 * 128 + 2, 4 * 128 + 3 * 2)  # 2 cameras x 4 frames, 2 px gaps
+
+
+def test_the_failure_monitor_judges_the_behaviour_so_far_of_each_episode():
+    from bench.paper_tables import so_far
+
+    # a good place after a bad pick stays a failure; another episode starts afresh
+    verdict = so_far([0.2, 0.9, 0.8, 0.7, 0.95], ["a", "a", "b", "b", "c"]).tolist()
+    assert verdict == pytest.approx([0.2, 0.2, 0.8, 0.7, 0.95])
