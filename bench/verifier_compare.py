@@ -113,6 +113,9 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=RESULTS / "verifier_compare.json")
+    p.add_argument("--keep", action="store_true", help="add to the rows already in --out (a row of the same name "
+                   "is replaced), so that slow rows can be measured in separate runs")
+    p.add_argument("--note", default="", help="a paragraph above the table: the machine, what shared it")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     assert set(PAPER) <= set(PAPER_TASKS)
@@ -132,7 +135,10 @@ def main() -> int:
     for path in args.cross_encoder:
         rows.append(row(f"cross-encoder {path.parent.name}", CrossEncoder.load(path),
                         {"training": _training_summary(record(path.parent))}, args.n, args.seed))
-    write_table(args.out, rows, markdown(rows))
+    if args.keep and args.out.is_file():
+        names = {r["verifier"] for r in rows}
+        rows = [r for r in json.loads(args.out.read_text()) if r["verifier"] not in names] + rows
+    write_table(args.out, rows, (args.note.strip() + "\n\n" if args.note.strip() else "") + markdown(rows))
     return 0
 
 
