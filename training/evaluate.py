@@ -283,6 +283,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--cross-encoder", type=Path, help="a train-cross-encoder verifier directory")
     se.add_argument("--objects", nargs="+", help="pair objects (default: the bundle's task's)")
     se.add_argument("--split", choices=["eval", "dev"], default="eval")
+    se.add_argument("--data", type=Path, help="also score the bundle's narrator's own narrations of this "
+                    "dataset's held-out test windows (the bundle's training data)")
     for s in (ch, lat, na, se):
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--device", help="cpu or cuda (default: cuda when available)")

@@ -26,6 +26,7 @@ FILL = {"h": 8, "upright": "stays upright", "moved": "", "part": "rim", "where":
 RELEASE_CM = {"placed_in_bowl": 3, "dropped_into_bowl": 18, "bounced_out": 20}
 # which sim task narrates each object's categories
 SIM_TASK = {"cup": "cup", "fork": "fork", "fork_place": "fork"}
+PHASE_OBJECT = {("cup", "grasp"): "cup", ("fork", "pick"): "fork", ("fork", "place"): "fork_place"}
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,33 @@ def sim_narrations(obj: str, canonical_only: bool = False) -> dict[str, list[str
     for role, cat in categories(obj).items():
         texts = [t.format(**FILL, r=RELEASE_CM.get(cat, 3)) for t in table[cat]]
         out[role] = texts[:1] if canonical_only else texts
+    return out
+
+
+def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: int = 4) -> dict[str, dict[str, list]]:
+    """The bundle's narrator's own words: its narrations of the imagined latents of the held-out test
+    windows of `data` (the split its training kept out), grouped by the category each narration
+    names (training.evaluate's matcher), up to `per_role` distinct ones per role. Objects a role of
+    which the narrator never narrated are left out."""
+    import torch
+
+    from training.evaluate import narration_category
+    from training.vqa import build_vqa
+
+    test = build_vqa(data, bundle.world_model, seed=int(bundle.manifest.get("training", {}).get("seed", 0)))["test"]
+    with torch.no_grad():
+        texts = [t for i in range(0, len(test), 8) for t in bundle.narrator.narrate(test.latents[i:i + 8])]
+    found: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for text, phase in zip(texts, test.phases, strict=True):
+        obj = PHASE_OBJECT.get((test.task, phase))
+        category = narration_category(test.task, phase, text)
+        if obj in objects and text not in found[obj][category]:
+            found[obj][category].append(text)
+    out = {}
+    for obj in objects:
+        roles = {role: found[obj][cat][:per_role] for role, cat in categories(obj).items()}
+        if all(roles.values()):
+            out[obj] = roles
     return out
 
 
@@ -123,10 +151,15 @@ def run(args) -> dict:
         objects = args.objects or sorted({p.object for p in load_pairs()})
     pairs = load_pairs(args.split, objects)
     result = {"split": args.split, "objects": list(objects), "source": str(args.bundle or args.cross_encoder)}
-    for name, canonical in (("canonical", True), ("all_phrasings", False)):
-        cands = {obj: sim_narrations(obj, canonical) for obj in objects}
-        result[name] = evaluate(verifier, pairs, cands)
+    sources = {name: {obj: sim_narrations(obj, canonical) for obj in objects}
+               for name, canonical in (("canonical", True), ("all_phrasings", False))}
+    if args.data:
+        if not args.bundle:
+            raise SystemExit("forewarn eval sensitivity: --data needs --bundle (its narrator narrates the windows)")
+        sources["narrator"] = narrator_narrations(bundle, args.data, objects)
+        result["narrator_objects"] = sorted(sources["narrator"])
+    for name, cands in sources.items():
+        result[name] = evaluate(verifier, [p for p in pairs if p.object in cands], cands)
         print(markdown(result[name], f"{result['source']}: {args.split} pairs, {name.replace('_', ' ')} narrations"))
-    result["markdown"] = "".join(markdown(result[n], f"{n.replace('_', ' ')} narrations")
-                                 for n in ("canonical", "all_phrasings"))
+    result["markdown"] = "".join(markdown(result[n], f"{n.replace('_', ' ')} narrations") for n in sources)
     return result
