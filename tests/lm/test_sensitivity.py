@@ -106,3 +106,28 @@ def test_the_shipped_cup_verifier_ranks_handle_and_rim_by_what_the_task_asks():
     not_handle = bundle.verifier.choose("Pick up the cup without touching the handle.", [handle, rim])
     assert by_handle[0] > by_handle[1], by_handle
     assert not_handle[1] > not_handle[0], not_handle
+
+
+def test_the_narrators_own_words_are_grouped_by_the_outcome_they_name(tmp_path):
+    """A small simulator dataset: the shipped Cup narrator narrates its held-out windows, and each
+    candidate a pair is scored on names the category of its role."""
+    import subprocess
+    import sys
+
+    from models.bundle import Bundle
+    from training.evaluate import narration_category
+    from training.sensitivity import categories, narrator_narrations
+
+    repo = Path(__file__).resolve().parents[2]
+    data = tmp_path / "cup.hdf5"
+    subprocess.run([sys.executable, "-m", "service.cli", "sim", "generate", "--task", "cup", "--episodes", "40",
+                    "--seed", "3", "--workers", "1", "--quiet", "--out", str(data)], cwd=repo, check=True,
+                   capture_output=True)
+    bundle = Bundle.load(repo / "bundles" / "cup", device="cpu")
+    found = narrator_narrations(bundle, data, ["cup"])
+    assert set(found) == {"cup"}  # these 6 held-out windows hold a handle lift, a rim lift and a knock
+    for obj, roles in found.items():
+        for role, texts in roles.items():
+            assert texts and len(set(texts)) == len(texts)
+            assert all(narration_category("cup", "grasp", t) == categories(obj)[role] for t in texts)
+    assert narrator_narrations(bundle, data, ["fork"]) == {}  # no fork windows in a cup dataset
