@@ -21,13 +21,13 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 
 
-def load_bundle(path, lm_dtype: str = "auto", merge: bool | None = None):
-    """On the CPU, as `forewarn serve` loads it by default (LM dtype auto, narrator merged where the
-    verifier allows)."""
-    from models.backbone import serving_dtype
+def load_bundle(path, lm_dtype: str = "auto", merge: bool = True):
+    """On the CPU, as `forewarn serve` loads it by default (Bundle.load_for_serving: LM dtype auto, the
+    narrator merged where the verifier allows), or in another dtype / unmerged."""
     from models.bundle import Bundle
+    from models.settings import ModelSettings
 
-    return Bundle.load(path, device="cpu", lm_dtype=serving_dtype(lm_dtype, "cpu"), merge=merge)
+    return Bundle.load_for_serving(path, "cpu", ModelSettings(lm_dtype=lm_dtype, merge_narrator=merge))
 
 
 def free_port() -> int:

@@ -327,7 +327,7 @@ def decoding_candidates(bundles: dict[tuple, object], requests: list[dict], opti
     before, as in a server since its start. Besides identical texts, a narration counts as the same
     outcome when it names the same category as the reference's (training.evaluate's matcher, which
     narration GT accuracy uses: accuracy cannot move by more than the share of changed categories)."""
-    from training.evaluate import narration_category
+    from training.narration_categories import narration_category
 
     memories = {name: RuntimeMemory() for name in DECODING_CANDIDATES}  # no row profits from another's work
     runs = {name: [] for name in DECODING_CANDIDATES}

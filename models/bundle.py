@@ -30,9 +30,17 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from models.backbone import DEFAULT_BACKBONE, default_device, ensure_builtin, load_backbone, sha256_file
+from models.backbone import (
+    DEFAULT_BACKBONE,
+    default_device,
+    ensure_builtin,
+    load_backbone,
+    serving_dtype,
+    sha256_file,
+)
 from models.lm_runtime import LatentLM, portable_adapter_config
 from models.narrator import Narrator
+from models.settings import ModelSettings
 from models.verifiers import Verifier, VerifierContext, VerifierSpec, VerifierSpecError, build_verifier
 from models.verifiers.local import META_FILE, PROMPT_KEYS, TRAINED_CHOICE_METHOD, read_verifier_meta, trained_spec
 from models.world_model import CONFIG_FILE, WEIGHTS_FILE, WorldModel, WorldModelConfig
@@ -278,6 +286,17 @@ class Bundle:
                 raise BundleError(f"verifier: cannot merge the narrator while the verifier is {spec.kind!r}")
             lm.merge()
         return cls(path, manifest, world_model, lm, Narrator(lm), chosen, spec)
+
+
+    @classmethod
+    def load_for_serving(cls, path: str | Path, device: str | torch.device | None = None,
+                         settings: ModelSettings | None = None, **kwargs) -> Bundle:
+        """Load as `forewarn serve` does: the LM in settings.lm_dtype (auto: bf16 where it is native),
+        the narrator merged into it when settings.merge_narrator and the verifier allows."""
+        settings = settings or ModelSettings()
+        device = torch.device(device) if device is not None else default_device()
+        return cls.load(path, device, lm_dtype=serving_dtype(settings.lm_dtype, device),
+                        merge=None if settings.merge_narrator else False, cache=settings.cache, **kwargs)
 
 
 def tiny_backbone(out_dir: Path, seed: int = 0, hidden: int = 64, layers: int = 2) -> Path:

@@ -331,13 +331,9 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
         try:
             loaded = bundle
             if loaded is None:
-                from models.backbone import default_device, serving_dtype
                 from models.bundle import Bundle
 
-                device = settings.device or default_device()
-                loaded = Bundle.load(settings.bundle, device=device, cache=settings.cache,
-                                     lm_dtype=serving_dtype(settings.lm_dtype, device),
-                                     merge=None if settings.merge_narrator else False)
+                loaded = Bundle.load_for_serving(settings.bundle, settings.device, settings)
             engine.start(loaded)
         except Exception as e:
             if engine.state != "failed":

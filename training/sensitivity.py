@@ -68,7 +68,7 @@ def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: in
     which the narrator never narrated are left out."""
     import torch
 
-    from training.evaluate import narration_category
+    from training.narration_categories import narration_category
     from training.vqa import build_vqa
 
     test = build_vqa(data, bundle.world_model, seed=int(bundle.manifest.get("training", {}).get("seed", 0)))["test"]
@@ -143,7 +143,7 @@ def run(args) -> dict:
     from models.verifiers.cross_encoder import CrossEncoder
 
     if args.bundle:
-        bundle = Bundle.load(args.bundle, device=args.device)
+        bundle = Bundle.load_for_serving(args.bundle, args.device)  # its narrator as served
         verifier, task = bundle.verifier, bundle.manifest.get("training", {}).get("task")
         objects = args.objects or OBJECTS_OF_TASK.get(task) or sorted({p.object for p in load_pairs()})
     else:

@@ -115,7 +115,7 @@ def test_the_narrators_own_words_are_grouped_by_the_outcome_they_name(tmp_path):
     import sys
 
     from models.bundle import Bundle
-    from training.evaluate import narration_category
+    from training.narration_categories import narration_category
     from training.sensitivity import categories, narrator_narrations
 
     repo = Path(__file__).resolve().parents[2]

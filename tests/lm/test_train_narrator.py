@@ -14,7 +14,7 @@ import torch
 from models.bundle import BACKBONE_DIR, Bundle
 from models.world_model import WorldModel, WorldModelConfig, downsample
 from training import train_narrator
-from training.evaluate import narration_category
+from training.narration_categories import narration_category
 from training.vqa import build_vqa, window_latents, windows
 
 NARR = {"handle_lift": "The robot grasps the cup by the handle and lifts it about 7 cm; the cup stays upright.",
