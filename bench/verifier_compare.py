@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from bench.verifier_ablation import record, write_table
+from models.verifiers import VerifierError
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
 from training.verifier_corpus import PAPER_TASKS, choice_items, contrast_groups, judge_items, paper_choice_items
@@ -31,9 +32,34 @@ RESULTS = Path(__file__).parent / "results"
 PAPER = ("cup_serve", "cup_oily_handle", "fork_sanitation", "fork_contact")
 
 
+class Unanswered:
+    """An endpoint's verifier, item by item: an item it answers with something unusable (VerifierError)
+    scores NaN, which every metric here counts as wrong, and is counted in `failed`."""
+
+    def __init__(self, verifier):
+        self.verifier, self.failed = verifier, 0
+
+    def _each(self, fn, items) -> list[torch.Tensor]:
+        out = []
+        for item in items:
+            try:
+                out += fn([item])
+            except VerifierError:
+                self.failed += 1
+                out.append(torch.full((len(item[1]),), float("nan")))
+        return out
+
+    def choose_many(self, items, calibrate=None) -> list[torch.Tensor]:
+        return self._each(self.verifier.choose_many, items)
+
+    def judge_many(self, items) -> list[torch.Tensor]:
+        return self._each(self.verifier.judge_many, items)
+
+
 def choice_accuracy(verifier, items) -> float:
     scores = verifier.choose_many([(c.task, c.narrations) for c in items])
-    return round(sum(int(s.argmax()) in c.good for c, s in zip(items, scores, strict=True)) / len(items), 3)
+    return round(sum(bool(s.isfinite().all()) and int(s.argmax()) in c.good
+                     for c, s in zip(items, scores, strict=True)) / len(items), 3)
 
 
 def contrast_accuracy(verifier, groups) -> float:
@@ -44,7 +70,8 @@ def contrast_accuracy(verifier, groups) -> float:
 
 def judge_accuracy(verifier, items) -> float:
     p = verifier.judge_many([(j.task, [j.narration]) for j in items])
-    return round(sum((float(x[0]) >= 0.5) == j.ok for x, j in zip(p, items, strict=True)) / len(items), 3)
+    return round(sum(bool(x.isfinite().all()) and (float(x[0]) >= 0.5) == j.ok
+                     for x, j in zip(p, items, strict=True)) / len(items), 3)
 
 
 def latency_ms(verifier, repeats: int = 7) -> float:
@@ -72,6 +99,8 @@ def row(name: str, verifier, settings: dict, n: int, seed: int) -> dict:
     r["sensitivity"] = report["flip_rate"]
     r["sensitivity_by_class"] = {k: v["flip_rate"] for k, v in report["by_class"].items()}
     r["latency_ms_k6"] = latency_ms(verifier)
+    if isinstance(verifier, Unanswered):
+        r["unanswered_items"] = verifier.failed
     print(json.dumps(r), flush=True)
     return r
 
@@ -82,7 +111,9 @@ def markdown(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * (9 + len(PAPER))]
     for r in rows:
         cls = r["sensitivity_by_class"]
-        lines.append(f"| {r['verifier']} | {r.get('training', '')} | {r['choice_seen']} | {r['choice_unseen']} | "
+        unanswered = f" ({r['unanswered_items']} items answered unusably: wrong)" if r.get("unanswered_items") else ""
+        lines.append(f"| {r['verifier']} | {r.get('training', '')}{unanswered} | {r['choice_seen']} | "
+                     f"{r['choice_unseen']} | "
                      f"{r['contrast_seen']} | {r['contrast_unseen']} | {r['judge_unseen']} | "
                      + " | ".join(str(r["paper"][p]) for p in PAPER)
                      + f" | {r['sensitivity']} ({cls.get('explicit')} / {cls.get('indirect')})"
@@ -129,7 +160,7 @@ def main() -> int:
     for target in args.openai:
         base_url, _, model = target.partition("=")
         b = Bundle.load(args.bundle[0], device="cpu", verifier={"kind": "openai", "base_url": base_url, "model": model})
-        rows.append(row(f"openai-compatible endpoint: {Path(model).name}", b.verifier,
+        rows.append(row(f"openai-compatible endpoint: {Path(model).name}", Unanswered(b.verifier),
                         {"training": args.openai_label or "zero-shot"}, args.n, args.seed))
         del b
     for path in args.cross_encoder:

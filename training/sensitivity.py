@@ -105,7 +105,8 @@ def evaluate(verifier, pairs: Sequence[Pair], candidates: dict[str, dict[str, li
     per_pair = defaultdict(list)
     for n, i in enumerate(owners):
         under_first, under_second = scores[2 * n], scores[2 * n + 1]
-        per_pair[i].append(float(int(under_first.argmax()) == 0 and int(under_second.argmax()) == 1))
+        answered = bool(under_first.isfinite().all() and under_second.isfinite().all())  # else: no flip
+        per_pair[i].append(float(answered and int(under_first.argmax()) == 0 and int(under_second.argmax()) == 1))
     flips = [sum(v) / len(v) for _, v in sorted(per_pair.items())]
     report = {"pairs": len(pairs), "flip_rate": _mean(flips), "by_class": {}, "by_object": {}, "failures": []}
     for key, attr in (("by_class", "cls"), ("by_object", "object")):

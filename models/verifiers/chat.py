@@ -57,10 +57,12 @@ class ChatVerifier(Verifier):
         logp = torch.tensor([first.get(label.upper(), float("-inf")) for label in labels])
         if torch.isfinite(logp).any():
             return logp.softmax(-1)
-        words = [w.strip(".:),;!").upper() for w in text.split()]
-        for w in words:
-            if w in [label.upper() for label in labels]:
-                return F.one_hot(torch.tensor([label.upper() for label in labels].index(w)), len(labels)).float()
+        # the first word that is a label: option letters as written ("The answer is B.", not the
+        # article in "a cup"), words (Yes / No) in any case
+        for w in (w.strip(".:),;!\"'") for w in text.split()):
+            for i, label in enumerate(labels):
+                if w == label or (len(label) > 1 and w.upper() == label.upper()):
+                    return F.one_hot(torch.tensor(i), len(labels)).float()
         raise VerifierError(f"verifier answered {text!r}, expected one of {list(labels)}")
 
     def choose_many(self, items: Items, calibrate: str | None = None) -> list[torch.Tensor]:
@@ -70,7 +72,7 @@ class ChatVerifier(Verifier):
             check_options(task, narrations)
             options = "\n".join(f"{LABELS[i]}. {n.strip()}" for i, n in enumerate(narrations))
             prompt = self.prompts["choose"].format(task=task, options=options)
-            text, first = self._ask(prompt + " Answer with the letter only.", 4)
+            text, first = self._ask(prompt + " Answer with the letter only.", 8)  # room for "The answer is B"
             return self._distribution(text, first, LABELS[:len(narrations)])
 
         with ThreadPoolExecutor(self.max_workers) as pool:

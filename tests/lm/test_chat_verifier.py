@@ -43,7 +43,8 @@ class ChatHandler(BaseHTTPRequestHandler):
         else:
             answer = "Yes" if word in user.split("Behaviour:")[1] else "No"
             labels = ["Yes", "No"]
-        msg = {"index": 0, "message": {"role": "assistant", "content": answer}, "finish_reason": "stop"}
+        content = f"Well, a fine question. The answer is {answer}." if mode == "chatty" else answer
+        msg = {"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}
         if mode == "prefer" and body.get("logprobs"):
             top = [{"token": (" " if i % 2 else "") + label, "logprob": -0.1 if label == answer else -3.0}
                    for i, label in enumerate(labels)]
@@ -78,6 +79,12 @@ def test_choose_reads_the_answer_letters_logprobs(server_url):
 def test_without_logprobs_the_letter_in_the_text_is_used(server_url):
     p = ChatVerifier(server_url, "nolog:knocks").choose("Clear the table", OPTIONS)
     assert p.tolist() == [0.0, 0.0, 1.0]
+
+
+def test_a_chatty_answer_gives_its_letter_not_an_article(server_url):
+    assert ChatVerifier(server_url, "chatty:knocks").choose("Clear the table", OPTIONS).tolist() == [0.0, 0.0, 1.0]
+    assert ChatVerifier(server_url, "chatty:rim").judge("Pick up the cup; the handle is oily", OPTIONS).tolist() == \
+        [0.0, 1.0, 0.0]
 
 
 def test_judge_gives_p_success_per_narration(server_url):
