@@ -17,8 +17,9 @@ training_spec() { case "$1" in cup) echo cup_serve ;; fork) echo fork_sanitation
   fw train-verifier --out runs/verifier --minutes 25 --threads 2 --seed "$SEED"
 # the shipped verifier: a cross-encoder trained on contrasting tasks, so that the task decides its answer
 [ -f runs/cross_encoder/report.json ] ||
-  fw train-task-verifier --out runs/cross_encoder --steps 1500 --minutes 45 --lr 1e-4 --groups 8 --judge-items 8 \
-    --judge-from 600 --threads 1 --focus cup teacup fork spoon saucepan pitcher "frying pan" knife --focus-rate 0.5 \
+  fw train-task-verifier --out runs/cross_encoder --steps 3500 --minutes 72 --lr 1e-4 --groups 8 --judge-items 8 \
+    --judge-from 600 --val-every 200 --threads 1 --focus cup teacup fork spoon saucepan pitcher "frying pan" knife \
+    --focus-rate 0.5 \
     --seed "$SEED"
 
 for task in $TASKS; do
@@ -30,7 +31,7 @@ for task in $TASKS; do
   fw train-narrator --data "data/$task.hdf5" --world-model "runs/$task/world_model" --seed "$SEED" \
     --verifier runs/verifier/verifier_adapter --minutes 12 --threads 2 --val-every 16 --out "bundles/$task"
   fw bundle set-verifier --bundle "bundles/$task" --verifier runs/cross_encoder/verifier
-  fw eval sensitivity --bundle "bundles/$task" --json "bench/results/sensitivity_$task.json"
+  fw eval sensitivity --bundle "bundles/$task" --data "data/$task.hdf5" --json "bench/results/sensitivity_$task.json"
   fw sim train-classifier --data "data/$task.hdf5" --world-model "runs/$task/world_model" \
     --spec "$(training_spec "$task")" --out "runs/$task/classifier" --epochs 40
   .venv/bin/python -m bench.paper_tables --task "$task" --bundle "bundles/$task" \
