@@ -64,8 +64,9 @@ def sim_narrations(obj: str, canonical_only: bool = False) -> dict[str, list[str
 def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: int = 4) -> dict[str, dict[str, list]]:
     """The bundle's narrator's own words: its narrations of the imagined latents of the held-out test
     windows of `data` (the split its training kept out), grouped by the category each narration
-    names (training.evaluate's matcher), up to `per_role` distinct ones per role. Objects a role of
-    which the narrator never narrated are left out."""
+    names (training.narration_categories), up to `per_role` distinct ones per role. Objects whose
+    two required behaviours the narrator never narrated there are left out; a missing clumsy failure
+    (the distractor) is the simulator's canonical one."""
     import torch
 
     from training.narration_categories import narration_category
@@ -83,7 +84,9 @@ def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: in
     out = {}
     for obj in objects:
         roles = {role: found[obj][cat][:per_role] for role, cat in categories(obj).items()}
-        if all(roles.values()):
+        if not roles["distractor"]:  # a clumsy failure the test windows lack: the simulator's own words
+            roles["distractor"] = sim_narrations(obj, canonical_only=True)["distractor"]
+        if roles["a"] and roles["b"]:
             out[obj] = roles
     return out
 
