@@ -61,8 +61,13 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
     p.add_argument("--out", type=Path, default=RESULTS / "verifier_ablation.json")
+    p.add_argument("--keep", action="store_true", help="add to the rows in --out (a row of the same run directory "
+                   "is replaced): runs whose directories are gone stay in the table")
     args = p.parse_args()
     rows = [row(label, Path(path)) for label, _, path in (r.rpartition("=") for r in args.runs)]
+    if args.keep and args.out.is_file():
+        dirs = {r["dir"] for r in rows}
+        rows = [r for r in json.loads(args.out.read_text()) if r["dir"] not in dirs] + rows
     write_table(args.out, rows, markdown(rows))
     return 0
 

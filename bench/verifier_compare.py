@@ -125,7 +125,8 @@ def _training_summary(report: dict) -> str:
     s = report.get("settings", {})
     return (f"{s.get('objective')} loss, {s.get('groups_per_step')} contrast groups + {s.get('judge_per_step')} "
             f"judge items/step (judge from step {s.get('judge_from', 0)}), lr {s.get('lr')}, "
-            f"best of {report.get('step')} steps @ {report.get('best', {}).get('step')}, float32")
+            f"best of {report.get('step')} steps @ {report.get('best', {}).get('step')}, "
+            f"{ {'bf16': 'bf16 autocast steps'}.get(s.get('precision'), 'float32') }")
 
 
 def main() -> int:
