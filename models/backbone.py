@@ -40,6 +40,9 @@ def default_dtype(device: torch.device | str) -> torch.dtype:
     return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
 
 
+PRECISIONS = ("auto", "bf16", "fp32")  # training steps: auto is bf16 autocast where bf16_is_fast
+
+
 def bf16_is_fast(device: torch.device | str) -> bool:
     """Whether bf16 matrix products run natively here: CUDA, or a CPU with AMX / AVX-512 BF16 (where
     oneDNN runs a [96, 576] x [576, 1536] product 3.6x faster than in fp32 on one core). Elsewhere a

@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-from models.backbone import DEFAULT_BACKBONE, load_backbone, sha256_file
+from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_is_fast, load_backbone, sha256_file
 from models.bundle import Bundle
 from models.lm_runtime import LatentLM, LoraSettings
 from models.verifiers import CHOICE_METHODS, VerifierSpec
@@ -91,7 +91,9 @@ def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
-          choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None) -> dict:
+          choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto") -> dict:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -105,6 +107,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         meta = read_verifier_meta(verifier)
         prompts = meta["prompts"]  # the verifier only answers well with the prompts it was trained on
     model, tokenizer = load_backbone(backbone, device)
+    # bf16 autocast for the training steps only (validation and the written bundle stay in the model's dtype)
+    bf16 = precision == "bf16" or (precision == "auto" and bf16_is_fast(model.device))
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
     lm.projector = StandardizedProjector(lm.projector, train_set.latents)
     _match_embedding_scale(lm, train_set.latents)
@@ -147,7 +151,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                 for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
                     g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
                 idx = order[i:i + batch]
-                loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
+                with torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=bf16):
+                    loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
@@ -180,7 +185,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         verifier_spec = trained_spec(meta, choice_method)
     info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
             "seed": seed, "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
-            "batch": batch, "lr": lr,
+            "batch": batch, "lr": lr, "bf16_steps": bf16,
             "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
     Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
@@ -208,6 +213,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="training steps in bf16 autocast (auto: where bf16 matrix products are native)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -216,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
                      args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
-                     args.choice_method, args.val_every)
+                     args.choice_method, args.val_every, args.precision)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

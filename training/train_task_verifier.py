@@ -32,14 +32,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from models.backbone import bf16_is_fast
+from models.backbone import PRECISIONS, bf16_is_fast
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
 from training.verifier_corpus import contrast_groups, judge_items
 
 OBJECTIVES = ("bce", "pairwise")
-PRECISIONS = ("auto", "bf16", "fp32")
 
 
 class Trainable(nn.Module):
