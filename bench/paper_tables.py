@@ -77,16 +77,11 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
 
     from sim.classifier_baseline import success_labels
     from training.data import load_episodes
-    from training.vqa import build_vqa
+    from training.vqa import held_out_narrated
 
     bundle = load_bundle(bundle_dir)  # as `forewarn serve` loads it
-    split_seed = int(bundle.manifest.get("training", {}).get("seed", 0))
-    test = build_vqa(data, bundle.world_model, seed=split_seed)["test"]
+    test, narrations = held_out_narrated(bundle, data)
     episodes = {e.name: e for e in load_episodes(data, list(bundle.world_model.cfg.cameras))}
-    narrations = []
-    with torch.no_grad():
-        for i in range(0, len(test), 8):
-            narrations += bundle.narrator.narrate(test.latents[i:i + 8])
     rows = []
     for spec in specs:
         labels, seen = [], {}

@@ -50,6 +50,14 @@ def bf16_is_fast(device: torch.device | str) -> bool:
     return torch.device(device).type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
+def bf16_steps(precision: str, device: torch.device | str) -> bool:
+    """Whether training steps run in bf16 autocast: `precision` is one of PRECISIONS, auto meaning
+    where bf16_is_fast."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
+    return precision == "bf16" or (precision == "auto" and bf16_is_fast(device))
+
+
 def serving_dtype(name: str, device: torch.device | str) -> torch.dtype:
     """The LM's dtype for inference: `auto` is bf16 where bf16_is_fast, else fp32."""
     if name not in LM_DTYPES:

@@ -287,7 +287,6 @@ class Bundle:
             lm.merge()
         return cls(path, manifest, world_model, lm, Narrator(lm), chosen, spec)
 
-
     @classmethod
     def load_for_serving(cls, path: str | Path, device: str | torch.device | None = None,
                          settings: ModelSettings | None = None, **kwargs) -> Bundle:

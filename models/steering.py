@@ -179,12 +179,12 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    items = [(queries[i].task, narrations[i]) for i in steer]
     p_success = dict(zip(judged, _judge(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
                          strict=True)) if judged else {}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
         scores = {i: choice_from_judgement(p_success[i]) for i in steer}
     else:
+        items = [(queries[i].task, narrations[i]) for i in steer]
         calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
         scores = dict(zip(steer, bundle.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
     t_verify = _ms(t0)

@@ -67,14 +67,10 @@ def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: in
     names (training.narration_categories), up to `per_role` distinct ones per role. Objects whose
     two required behaviours the narrator never narrated there are left out; a missing clumsy failure
     (the distractor) is the simulator's canonical one."""
-    import torch
-
     from training.narration_categories import narration_category
-    from training.vqa import build_vqa
+    from training.vqa import held_out_narrated
 
-    test = build_vqa(data, bundle.world_model, seed=int(bundle.manifest.get("training", {}).get("seed", 0)))["test"]
-    with torch.no_grad():
-        texts = [t for i in range(0, len(test), 8) for t in bundle.narrator.narrate(test.latents[i:i + 8])]
+    test, texts = held_out_narrated(bundle, data)
     found: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     for text, phase in zip(texts, test.phases, strict=True):
         obj = PHASE_OBJECT.get((test.task, phase))

@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_is_fast, load_backbone, sha256_file
+from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_steps, load_backbone, sha256_file
 from models.bundle import Bundle
 from models.lm_runtime import LatentLM, LoraSettings
 from models.verifiers import CHOICE_METHODS, VerifierSpec
@@ -92,8 +92,6 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
           choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto") -> dict:
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -108,7 +106,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         prompts = meta["prompts"]  # the verifier only answers well with the prompts it was trained on
     model, tokenizer = load_backbone(backbone, device)
     # bf16 autocast for the training steps only (validation and the written bundle stay in the model's dtype)
-    bf16 = precision == "bf16" or (precision == "auto" and bf16_is_fast(model.device))
+    bf16 = bf16_steps(precision, model.device)
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
     lm.projector = StandardizedProjector(lm.projector, train_set.latents)
     _match_embedding_scale(lm, train_set.latents)

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from models.backbone import PRECISIONS, bf16_is_fast
+from models.backbone import PRECISIONS, bf16_steps
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
@@ -174,10 +174,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
           precision: str = "auto") -> dict:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {OBJECTIVES}")
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
-    if precision == "auto":
-        precision = "bf16" if bf16_is_fast(device) else "fp32"  # a step 1.9x faster on one AMX core
+    precision = "bf16" if bf16_steps(precision, device) else "fp32"  # bf16: a step 1.9x faster on one AMX core
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)

@@ -87,8 +87,10 @@ def window_latents(wm: WorldModel, items: list[Window], oracle: bool = False, n:
 
 
 def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, val_fraction: float = 0.1,
-              test_fraction: float = 0.15, seed: int = 0, n: int = 16) -> dict[str, VQASet]:
-    """{"train", "val", "test"} VQA sets, split by episode (deterministic for the seed)."""
+              test_fraction: float = 0.15, seed: int = 0, n: int = 16,
+              splits: tuple[str, ...] = ("train", "val", "test")) -> dict[str, VQASet]:
+    """{"train", "val", "test"} VQA sets, split by episode (deterministic for the seed); the latents
+    are computed for `splits` only."""
     from training.data import dataset_info
 
     episodes = load_episodes(data, list(wm.cfg.cameras))
@@ -97,9 +99,21 @@ def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, val_fraction: fl
     train, val = split_episodes(rest, val_fraction / max(1e-9, 1 - test_fraction), seed + 1)
     sets = {}
     for name, eps in (("train", train), ("val", val), ("test", test)):
+        if name not in splits:
+            continue
         ws = windows(eps)
         sets[name] = VQASet(window_latents(wm, ws, oracle, n), [w.narration for w in ws], [w.category for w in ws],
                             [w.phase for w in ws], [w.episode.name for w in ws], task,
                             {"oracle": oracle, "episodes": sorted({w.episode.name for w in ws}),
                              "horizon": ws[0].end - ws[0].start if ws else 0})
     return sets
+
+
+def held_out_narrated(bundle, data: Path, batch: int = 8) -> tuple[VQASet, list[str]]:
+    """The test set of `data` as the bundle's narrator training split it (its recorded seed), and the
+    bundle's narrations of its imagined latents."""
+    seed = int(bundle.manifest.get("training", {}).get("seed", 0))
+    test = build_vqa(data, bundle.world_model, seed=seed, splits=("test",))["test"]
+    with torch.no_grad():
+        texts = [t for i in range(0, len(test), batch) for t in bundle.narrator.narrate(test.latents[i:i + batch])]
+    return test, texts

@@ -149,7 +149,7 @@ def test_adapter_configs_name_the_backbone_not_a_local_path(tiny_bundle):
 
 
 def test_a_bundle_serves_its_lm_in_bf16_where_asked_and_auto_picks_by_the_hardware(tiny_bundle, tiny):
-    from models.backbone import bf16_is_fast, serving_dtype
+    from models.backbone import bf16_is_fast, bf16_steps, serving_dtype
 
     b = Bundle.load(tiny_bundle, device="cpu", lm_dtype=torch.bfloat16)
     assert b.lm.dtype == torch.bfloat16 and next(b.lm.model.parameters()).dtype == torch.bfloat16
@@ -163,3 +163,7 @@ def test_a_bundle_serves_its_lm_in_bf16_where_asked_and_auto_picks_by_the_hardwa
     assert serving_dtype("float32", "cuda") == torch.float32
     with pytest.raises(ValueError, match="lm_dtype"):
         serving_dtype("int8", "cpu")
+    assert bf16_steps("auto", "cpu") == bf16_is_fast("cpu")
+    assert bf16_steps("bf16", "cpu") and not bf16_steps("fp32", "cpu")
+    with pytest.raises(ValueError, match="precision"):
+        bf16_steps("fp8", "cpu")
