@@ -135,6 +135,18 @@ def split_episodes(episodes: list[Episode], val_fraction: float, seed: int) -> t
     return ([e for i, e in enumerate(episodes) if i not in val], [e for i, e in enumerate(episodes) if i in val])
 
 
+SPLIT_FRACTIONS = {"val": 0.1, "test": 0.15}
+
+
+def dataset_splits(episodes: list[Episode], seed: int = 0, val_fraction: float = SPLIT_FRACTIONS["val"],
+                   test_fraction: float = SPLIT_FRACTIONS["test"]) -> dict[str, list[Episode]]:
+    """The one train / val / test split of a dataset by whole episodes, shared by the world model and the
+    narrator: the test episodes that narration is evaluated on never train either of them."""
+    rest, test = split_episodes(episodes, test_fraction, seed)
+    train, val = split_episodes(rest, val_fraction / max(1e-9, 1 - test_fraction), seed + 1)
+    return {"train": train, "val": val, "test": test}
+
+
 class WindowSampler:
     """Random [L]-step windows; an episode is picked in proportion to its number of windows, so every
     window in the dataset is equally likely (long episodes are not under-sampled)."""

@@ -11,6 +11,7 @@ is copied into the bundle; without one the bundle's verifier is the zero-shot ba
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -88,15 +89,30 @@ def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
         lm.projector.bias.zero_()
 
 
+def check_world_model_held_out(world_model: Path, test_episodes: list[str]) -> None:
+    """The narrator's test episodes must be unseen by the world model too (its training report names the
+    episodes it trained on), or the held-out accuracy would measure memorised imagination."""
+    report = world_model / "training_report.json"
+    if not report.is_file():
+        return  # a world model from elsewhere: nothing recorded to check against
+    seen = set((json.loads(report.read_text()).get("split") or {}).get("train") or [])
+    leaked = sorted(seen & set(test_episodes))
+    if leaked:
+        raise DataFileError(f"{world_model} trained on {len(leaked)} of the narrator's test episodes (e.g. "
+                            f"{leaked[0]}): train both with the same --split-seed")
+
+
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
-          choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto") -> dict:
+          choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto",
+          split_seed: int = 0) -> dict:
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
     wm.requires_grad_(False)
-    sets = build_vqa(data, wm, oracle=oracle, seed=seed)
+    sets = build_vqa(data, wm, oracle=oracle, split_seed=split_seed)
+    check_world_model_held_out(world_model, sets["test"].extra["episodes"])
     train_set, val_set = sets["train"], sets["val"]
     if len(train_set) == 0 or len(val_set) == 0:
         raise DataFileError(f"{data}: too few episodes for a train/validation split")
@@ -182,7 +198,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         lm.load_adapter(verifier, "verifier")
         verifier_spec = trained_spec(meta, choice_method)
     info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
-            "seed": seed, "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
+            "seed": seed, "split_seed": split_seed,
+            "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
             "batch": batch, "lr": lr, "bf16_steps": bf16,
             "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
@@ -209,6 +226,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle", action="store_true", help="train on posterior latents of the real frames (ablation)")
     p.add_argument("--name", help="bundle name (default: <task>-narrator)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the dataset's train/val/test episode split (the world model's)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--precision", choices=PRECISIONS, default="auto",
@@ -221,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
                      args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
-                     args.choice_method, args.val_every, args.precision)
+                     args.choice_method, args.val_every, args.precision, args.split_seed)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from models.normalize import MinMax
 from models.world_model import PRESETS, WorldModel, WorldModelConfig
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.data import DataFileError, Episode, WindowSampler, dataset_info, load_episodes, split_episodes
+from training.data import DataFileError, Episode, WindowSampler, dataset_info, dataset_splits, load_episodes
 
 
 @dataclass
@@ -60,7 +60,7 @@ def train_step(model: WorldModel, optimizer: torch.optim.Optimizer, batch: dict,
 
 @torch.no_grad()
 def validation_loss(model: WorldModel, episodes: list[Episode], seq_len: int, batch: int = 8,
-                    windows: int = 16) -> float:
+                    windows: int = 32) -> float:
     model.eval()
     sampler = WindowSampler(episodes, seq_len, seed=1234)  # fixed windows: comparable across steps
     losses = []
@@ -117,16 +117,40 @@ def plot_open_loop(errors: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def plot_curve(history: list[dict], path: Path) -> None:
+    """Training loss (mean since the previous validation) and validation loss against the step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [h["step"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, [h["train_loss"] for h in history], label="train (mean since last validation)")
+    ax.plot(steps, [h["val_loss"] for h in history], label="validation (held-out episodes)", marker="o", ms=3)
+    ax.set_yscale("log")
+    ax.set_xlabel("gradient step")
+    ax.set_ylabel("world-model loss")
+    ax.set_title("World-model training")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def train(data: Path, out: Path, preset: str = "small", steps: int | None = None, batch: int | None = None,
-          lr: float | None = None, seq_len: int | None = None, val_fraction: float = 0.1, seed: int = 0,
+          lr: float | None = None, seq_len: int | None = None, split_seed: int = 0, seed: int = 0,
           checkpoint_every: int = 250, device: str | None = None, resume: bool = True,
-          progress: bool = True) -> dict:
+          progress: bool = True, minutes: float | None = None, patience: int | None = None) -> dict:
+    """Train on the dataset's train split, validate on its val split every `checkpoint_every` steps and
+    keep the best validated weights in `out`; stop at `steps`, at the `minutes` budget (a rerun resumes)
+    or after `patience` validations without improvement (converged). The test split is never read."""
     tc = TRAIN_PRESETS[preset]
     tc = TrainConfig(steps or tc.steps, batch or tc.batch, seq_len or tc.seq_len, lr or tc.lr, tc.eps, tc.clip)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
-    episodes = load_episodes(data)
-    train_eps, val_eps = split_episodes(episodes, val_fraction, seed)
+    splits = dataset_splits(load_episodes(data), split_seed)
+    train_eps, val_eps = splits["train"], splits["val"] or splits["train"]
     first = train_eps[0]
     info = dataset_info(data)
     image_size = next(iter(first.images.values())).shape[1]
@@ -137,46 +161,69 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, eps=tc.eps)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint"
-    start_step, history = 0, []
+    start_step, history, best, stopped = 0, [], {"val_loss": float("inf"), "step": 0}, "steps"
     if resume and (ckpt / "state.json").exists():
         meta = load_checkpoint(ckpt, model, optimizer)
-        if meta["config"] != cfg.to_json():
-            raise ValueError(f"{ckpt} was written for a different config; use another --out or --no-resume")
-        start_step, history = meta["step"], meta["history"]
+        if meta["config"] != cfg.to_json() or meta.get("split_seed", 0) != split_seed:
+            raise ValueError(f"{ckpt} was written for a different config or split; use another --out or --no-resume")
+        start_step, history, best = meta["step"], meta["history"], meta.get("best", best)
     sampler = WindowSampler(train_eps, tc.seq_len, seed=seed + start_step)
 
     def checkpoint(step: int) -> None:
         save_checkpoint(ckpt, model, optimizer, {"step": step, "config": cfg.to_json(), "history": history,
-                                                 "data": str(data), "preset": preset})
+                                                 "best": best, "split_seed": split_seed, "data": str(data),
+                                                 "preset": preset})
 
+    deadline = time.time() + minutes * 60 if minutes else float("inf")
     model.train()
     bar = tqdm(range(start_step, tc.steps), initial=start_step, total=tc.steps, disable=not progress,
                desc="world model", dynamic_ncols=True)
-    step = start_step
+    step, since = start_step, []
     try:
         for step in bar:
             terms = train_step(model, optimizer, sampler.sample(tc.batch), tc.clip)
+            since.append(terms["loss"])
             bar.set_postfix({k: f"{terms[k]:.3g}" for k in ("loss", "image", "proprio", "dyn", "rep")})
-            if (step + 1) % checkpoint_every == 0 or step + 1 == tc.steps:
-                val = validation_loss(model, val_eps or train_eps, tc.seq_len)
-                history.append({"step": step + 1, "train": terms, "val_loss": val})
+            last = step + 1 == tc.steps or time.time() > deadline
+            if (step + 1) % checkpoint_every == 0 or last:
+                val = validation_loss(model, val_eps, tc.seq_len)
+                history.append({"step": step + 1, "train": terms, "train_loss": float(np.mean(since)),
+                                "val_loss": val})
+                since = []
+                if val < best["val_loss"]:
+                    best = {"val_loss": val, "step": step + 1}
+                    model.eval()
+                    model.save(out)  # the best validated weights so far are always the written model
+                    model.train()
                 checkpoint(step + 1)
+                if patience and len(history) - 1 - _best_index(history) >= patience:
+                    stopped = "converged"
+                    break
+                if time.time() > deadline:
+                    stopped = "time budget"
+                    break
     except KeyboardInterrupt:
         checkpoint(step)
         bar.close()
         print(f"interrupted at step {step}; checkpoint in {ckpt} (rerun the same command to resume)")
         raise
-    model.eval()
-    model.save(out)
-    held_out = val_eps or train_eps
-    errors = open_loop_errors(model, held_out, min(tc.seq_len, min(len(e) for e in held_out)))
+    bar.close()
+    model = WorldModel.load(out, dev)
+    errors = open_loop_errors(model, val_eps, min(tc.seq_len, min(len(e) for e in val_eps)))
     plot_open_loop(errors, out / "open_loop.png")
-    report = {"preset": preset, "steps": tc.steps, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
+    plot_curve(history, out / "validation_curve.png")
+    report = {"preset": preset, "steps": tc.steps, "steps_run": history[-1]["step"] if history else start_step,
+              "stopped": stopped, "best": best, "train_episodes": len(train_eps), "val_episodes": len(splits["val"]),
+              "split": {"seed": split_seed, **{k: [e.name for e in v] for k, v in splits.items() if k != "test"}},
               "dataset": info.get("env_args", {}), "history": history, "open_loop": errors,
               "open_loop_mean": {"model": float(np.mean(errors["model_mse"])),
                                  "copy_last": float(np.mean(errors["copy_last_mse"]))}}
     (out / "training_report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _best_index(history: list[dict]) -> int:
+    return min(range(len(history)), key=lambda i: history[i]["val_loss"])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -187,8 +234,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, help="windows per batch (default: the preset's)")
     p.add_argument("--seq-len", type=int, help="window length (default 64)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out for validation")
-    p.add_argument("--checkpoint-every", type=int, default=250)
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the dataset's train/val/test episode split (the narrator must use the same)")
+    p.add_argument("--checkpoint-every", type=int, default=250, help="validate and checkpoint every N steps")
+    p.add_argument("--minutes", type=float, help="time budget for this run; rerun the command to resume")
+    p.add_argument("--patience", type=int,
+                   help="stop after this many validations without a better validation loss (converged)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 on a shared machine)")
@@ -201,11 +252,14 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     try:
         report = train(args.data, args.out, args.preset, args.steps, args.batch, args.lr, args.seq_len,
-                       args.val_fraction, args.seed, args.checkpoint_every, args.device, args.resume)
+                       args.split_seed, args.seed, args.checkpoint_every, args.device, args.resume,
+                       minutes=args.minutes, patience=args.patience)
     except DataFileError as e:
         print(f"error: bad dataset: {e}", file=sys.stderr)
         return 2
     ol = report["open_loop_mean"]
-    print(f"done in {time.time() - t0:.0f} s; open-loop image MSE: model {ol['model']:.5f} vs copy-last "
-          f"{ol['copy_last']:.5f}; wrote {args.out}/world_model.safetensors, open_loop.png, training_report.json")
+    print(f"{report['stopped']} after {report['steps_run']} steps ({time.time() - t0:.0f} s this run); best "
+          f"validation loss {report['best']['val_loss']:.4g} at step {report['best']['step']}; open-loop image MSE: "
+          f"model {ol['model']:.5f} vs copy-last {ol['copy_last']:.5f}; wrote {args.out}/world_model.safetensors, "
+          "validation_curve.png, open_loop.png, training_report.json")
     return 0

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from models.steering import imagine
 from models.world_model import WorldModel, downsample
-from training.data import DataFileError, Episode, load_episodes, split_episodes
+from training.data import DataFileError, Episode, dataset_splits, load_episodes
 
 
 @dataclass
@@ -86,19 +86,16 @@ def window_latents(wm: WorldModel, items: list[Window], oracle: bool = False, n:
     return torch.cat(out) if out else torch.zeros(0, n, wm.latent_dim)
 
 
-def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, val_fraction: float = 0.1,
-              test_fraction: float = 0.15, seed: int = 0, n: int = 16,
+def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, split_seed: int = 0, n: int = 16,
               splits: tuple[str, ...] = ("train", "val", "test")) -> dict[str, VQASet]:
-    """{"train", "val", "test"} VQA sets, split by episode (deterministic for the seed); the latents
-    are computed for `splits` only."""
+    """{"train", "val", "test"} VQA sets on the dataset's episode split (`dataset_splits`, the one the
+    world model trained on); the latents are computed for `splits` only."""
     from training.data import dataset_info
 
     episodes = load_episodes(data, list(wm.cfg.cameras))
     task = (dataset_info(data).get("env_args") or {}).get("task", "")
-    rest, test = split_episodes(episodes, test_fraction, seed)
-    train, val = split_episodes(rest, val_fraction / max(1e-9, 1 - test_fraction), seed + 1)
     sets = {}
-    for name, eps in (("train", train), ("val", val), ("test", test)):
+    for name, eps in dataset_splits(episodes, split_seed).items():
         if name not in splits:
             continue
         ws = windows(eps)
@@ -110,10 +107,11 @@ def build_vqa(data: Path, wm: WorldModel, oracle: bool = False, val_fraction: fl
 
 
 def held_out_narrated(bundle, data: Path, batch: int = 8) -> tuple[VQASet, list[str]]:
-    """The test set of `data` as the bundle's narrator training split it (its recorded seed), and the
-    bundle's narrations of its imagined latents."""
-    seed = int(bundle.manifest.get("training", {}).get("seed", 0))
-    test = build_vqa(data, bundle.world_model, seed=seed, splits=("test",))["test"]
+    """The test set of `data` as the bundle's narrator training split it, and the bundle's narrations of
+    its imagined latents. Bundles written before `split_seed` was recorded split with their seed."""
+    training = bundle.manifest.get("training", {})
+    split_seed = int(training.get("split_seed", training.get("seed", 0)))
+    test = build_vqa(data, bundle.world_model, split_seed=split_seed, splits=("test",))["test"]
     with torch.no_grad():
         texts = [t for i in range(0, len(test), batch) for t in bundle.narrator.narrate(test.latents[i:i + batch])]
     return test, texts

@@ -64,7 +64,7 @@ def world_model_dir(tmp_path_factory):
 
 def test_vqa_windows_use_imagined_or_posterior_latents_split_by_episode(dataset, world_model_dir):
     wm = WorldModel.load(world_model_dir)
-    sets = build_vqa(dataset, wm, seed=0)
+    sets = build_vqa(dataset, wm, split_seed=0)
     eps = [set(s.extra["episodes"]) for s in sets.values()]
     assert sum(len(e) for e in eps) == 10 and not (eps[0] & eps[1] or eps[0] & eps[2] or eps[1] & eps[2])
     assert all(len(s) > 0 for s in sets.values())

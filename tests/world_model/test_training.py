@@ -6,14 +6,14 @@ import pytest
 
 from models.world_model import WorldModel
 from service.cli import main as forewarn
-from training.data import DataFileError, WindowSampler, load_episodes
+from training.data import DataFileError, WindowSampler, dataset_splits, load_episodes
 from training.train_world_model import train
 
 
 @pytest.fixture(scope="module")
 def trained(squares_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("wm")
-    report = train(squares_file, out, preset="tiny", steps=150, batch=8, seq_len=16, lr=2e-3,
+    report = train(squares_file, out, preset="tiny", steps=300, batch=8, seq_len=16, lr=2e-3,
                    checkpoint_every=50, resume=False, progress=False)
     return out, report
 
@@ -31,13 +31,34 @@ def test_short_training_lowers_the_loss_and_beats_copying_the_last_frame(trained
 
 def test_training_writes_model_figure_report_and_checkpoint(trained):
     out, _ = trained
-    for name in ("world_model.safetensors", "world_model.json", "open_loop.png", "training_report.json",
+    for name in ("world_model.safetensors", "world_model.json", "open_loop.png", "validation_curve.png",
+                 "training_report.json",
                  "checkpoint/model.safetensors", "checkpoint/optimizer.safetensors", "checkpoint/state.json"):
         assert (out / name).is_file(), name
     assert (out / "open_loop.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     model = WorldModel.load(out)
     # normalisation statistics were fitted on the data, not left at identity
     assert model.action_norm.low != [-1.0] * 8
+
+
+def test_world_model_never_trains_or_validates_on_the_test_episodes(squares_file, trained):
+    _, report = trained
+    test = {e.name for e in dataset_splits(load_episodes(squares_file))["test"]}
+    train_names, val_names = set(report["split"]["train"]), set(report["split"]["val"])
+    assert test and train_names and val_names
+    assert not (test & train_names or test & val_names or train_names & val_names)
+    assert len(test | train_names | val_names) == 24
+    # the written model is the best validated one
+    assert report["best"]["val_loss"] == min(h["val_loss"] for h in report["history"])
+
+
+def test_time_budget_stops_the_run_and_a_rerun_resumes_it(squares_file, tmp_path):
+    first = train(squares_file, tmp_path, preset="tiny", steps=30, batch=2, seq_len=8, checkpoint_every=10,
+                  progress=False, minutes=1e-6)
+    assert first["stopped"] == "time budget" and first["steps_run"] == 1
+    second = train(squares_file, tmp_path, preset="tiny", steps=30, batch=2, seq_len=8, checkpoint_every=10,
+                   progress=False)
+    assert second["stopped"] == "steps" and [h["step"] for h in second["history"]] == [1, 10, 20, 30]
 
 
 def test_resume_continues_from_the_checkpoint(squares_file, tmp_path):
