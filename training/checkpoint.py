@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 from pathlib import Path
 
 import torch
@@ -53,3 +54,30 @@ def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.op
         slots.setdefault(int(idx), {})[name] = torch.tensor(value)
     optimizer.load_state_dict({"state": slots, "param_groups": state["optimizer"]["param_groups"]})
     return state["meta"]
+
+
+class Trainable(torch.nn.Module):
+    """The trainable tensors of a model, for checkpoints (the frozen ones come from their files)."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.params = {k: v for k, v in model.named_parameters() if v.requires_grad}
+
+    def state_dict(self, *args, **kwargs):
+        return {k: v.detach() for k, v in self.params.items()}
+
+    def load_state_dict(self, state, strict: bool = True):
+        if set(state) != set(self.params):
+            raise ValueError(f"checkpoint: {len(set(state) ^ set(self.params))} tensor names differ from the model's")
+        with torch.no_grad():
+            for k, v in state.items():
+                self.params[k].copy_(v)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """A background job ignores Ctrl-C's SIGINT; `kill` (SIGTERM) then stops it as cleanly."""
+    signal.signal(signal.SIGTERM, _interrupt)

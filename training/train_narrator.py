@@ -4,9 +4,12 @@ dataset, with a frozen world model, and write a complete bundle.
     forewarn train-narrator --data data/cup.hdf5 --world-model runs/wm --verifier runs/verifier/verifier_adapter \
         --out bundles/cup
 
-The projector is trained fully, the LoRA adapter on top of the frozen backbone; validation loss after
-every epoch picks the best checkpoint (as the paper does). The verifier adapter (`forewarn train-verifier`)
-is copied into the bundle; without one the bundle's verifier is the zero-shot backbone."""
+The projector is trained fully, the LoRA adapter on top of the frozen backbone. Windows are drawn
+class-balanced (--balance); every --val-every steps the held-out validation episodes are narrated and
+the state whose narrations name the right outcome most often (then the lowest validation loss) is the
+one the bundle gets. The run is time-boxed (--minutes), stops when validation stops improving
+(--patience), checkpoints and resumes. The verifier adapter (`forewarn train-verifier`) is copied into
+the bundle; without one the bundle's verifier is the zero-shot backbone."""
 
 from __future__ import annotations
 
@@ -14,25 +17,28 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import torch
 import torch.nn as nn
+from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_steps, load_backbone, sha256_file
 from models.bundle import Bundle
 from models.lm_runtime import LatentLM, LoraSettings
+from models.narrator import Narrator
 from models.verifiers import CHOICE_METHODS, VerifierSpec
 from models.verifiers.local import TRAINED_CHOICE_METHOD, read_verifier_meta, trained_spec
 from models.world_model import WorldModel
+from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
 from training.data import DataFileError
 from training.losses import narration_loss
+from training.narration_categories import narration_category
 from training.vqa import VQASet, build_vqa
 
-
-def _trainable_state(lm: LatentLM) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in lm.named_parameters() if v.requires_grad}
+BEST_FILE = "best.safetensors"  # in the checkpoint: the best validated trainable tensors
 
 
 @torch.no_grad()
@@ -102,11 +108,38 @@ def check_world_model_held_out(world_model: Path, test_episodes: list[str]) -> N
                             f"{leaked[0]}): train both with the same --split-seed")
 
 
+def balanced_weights(categories: list[str], power: float) -> torch.Tensor:
+    """Sampling weight of each window: count(category) ** -power. 0 samples windows uniformly, 1 every
+    category equally often; in between a minority outcome (Cup's handle grasps: 73 of 263 training
+    windows against 131 rim grasps) is seen more often without repeating a class of two windows
+    a hundred times."""
+    counts = Counter(categories)
+    return torch.tensor([counts[c] ** -power for c in categories], dtype=torch.double)
+
+
+@torch.no_grad()
+def validation_accuracy(lm: LatentLM, vqa: VQASet, batch: int) -> float:
+    """Share of windows whose greedy narration names their true outcome category."""
+    lm.eval()
+    narrator = Narrator(lm)
+    texts = [t for i in range(0, len(vqa), batch) for t in narrator.narrate(vqa.latents[i:i + batch])]
+    lm.train()
+    hits = [narration_category(vqa.task, ph, t) == c for ph, t, c in zip(vqa.phases, texts, vqa.categories,
+                                                                         strict=True)]
+    return sum(hits) / max(len(hits), 1)
+
+
 def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None, backbone: str = DEFAULT_BACKBONE,
           minutes: float = 15.0, epochs: int = 10, batch: int = 8, lr: float = 1e-3, projector_lr: float = 1e-3,
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
           choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto",
-          split_seed: int = 0) -> dict:
+          split_seed: int = 0, balance: float = 0.5, patience: int | None = None, checkpoint: Path | None = None,
+          resume: bool = True) -> dict:
+    """Train on the split's train windows (drawn class-balanced), validate every `val_every` steps on its
+    val windows (greedy narration accuracy, then loss) and write the best validated state as a bundle.
+    Stops after `epochs`, at the `minutes` budget (total over resumed runs) or after `patience`
+    validations without a better one. Checkpoints (trainable tensors only) go to `checkpoint` at every
+    validation and on Ctrl-C / SIGTERM; rerunning the same command resumes."""
     t0 = time.time()
     torch.manual_seed(seed)
     wm = WorldModel.load(world_model, device)
@@ -130,78 +163,102 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     optimizer = torch.optim.AdamW([{"params": lora_params, "lr": lr},
                                    {"params": lm.projector.parameters(), "lr": projector_lr}], weight_decay=0.0)
     base_lrs = [g["lr"] for g in optimizer.param_groups]
+    trainable = Trainable(lm)
     steps_per_epoch = (len(train_set) + batch - 1) // batch
-    history = []
-    best = {"val_loss": validation_loss(lm, val_set, batch), "epoch": 0, "steps": 0}
-    best_state = _trainable_state(lm)
-    print(f"{len(train_set)} train / {len(val_set)} val / {len(sets['test'])} test windows; "
-          f"initial val loss {best['val_loss']:.3f}", flush=True)
-    gen = torch.Generator().manual_seed(seed)
-    step, stopped, losses = 0, "epochs", []
-    t_train = time.time()  # the budget counts training only, not building the VQA set
-    deadline = t_train + minutes * 60
+    total_steps = epochs * steps_per_epoch
     val_every = val_every or steps_per_epoch
+    settings = {"data": str(data), "world_model": str(world_model), "oracle": oracle, "seed": seed,
+                "split_seed": split_seed, "batch": batch, "lr": lr, "projector_lr": projector_lr, "epochs": epochs,
+                "balance": balance, "backbone": backbone}
+    ckpt = checkpoint or out.with_name(out.name + ".checkpoint")
+    state = {"step": 0, "history": [], "best": None, "train_seconds": 0.0, "stopped": "epochs",
+             "settings": settings}
+    if resume and (ckpt / "state.json").is_file():
+        state = load_checkpoint(ckpt, trainable, optimizer)
+        if state["settings"] != settings:
+            raise ValueError(f"{ckpt}: a checkpoint of other settings; use another --checkpoint or --no-resume")
+        print(f"resuming from step {state['step']}", flush=True)
+    best_state = (load_file(str(ckpt / BEST_FILE)) if state["best"] and (ckpt / BEST_FILE).is_file()
+                  else trainable.state_dict())
+    print(f"{len(train_set)} train / {len(val_set)} val / {len(sets['test'])} test windows", flush=True)
+    weights = balanced_weights(train_set.categories, balance)
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + state["step"])  # a resumed run draws new batches
+    losses: list[float] = []
+    t_run = time.time() - state["train_seconds"]
+    budget = minutes * 60
 
-    def validate(epoch: int) -> None:
-        nonlocal best, best_state
-        val = validation_loss(lm, val_set, batch)
-        history.append({"epoch": epoch, "steps": step, "train_loss": sum(losses) / max(len(losses), 1),
-                        "val_loss": val, "seconds": round(time.time() - t0, 1)})
+    def save() -> None:
+        save_checkpoint(ckpt, trainable, optimizer, state)
+        save_file({k: v.contiguous() for k, v in best_state.items()}, str(ckpt / BEST_FILE))
+
+    def validate() -> bool:
+        """Validate, keep the best; True when `patience` validations in a row brought nothing better."""
+        nonlocal best_state
+        record = {"step": state["step"], "epoch": state["step"] / steps_per_epoch,
+                  "train_loss": sum(losses) / max(len(losses), 1), "val_loss": validation_loss(lm, val_set, batch),
+                  "val_accuracy": validation_accuracy(lm, val_set, 2 * batch), "seconds": round(time.time() - t0, 1)}
+        state["history"].append(record)
         losses.clear()
-        marker = ""
-        if val < best["val_loss"]:
-            best, best_state, marker = {"val_loss": val, "epoch": epoch, "steps": step}, _trainable_state(lm), " (best)"
-        tqdm.write(f"epoch {epoch} step {step}: train loss {history[-1]['train_loss']:.3f}, "
-                   f"val loss {val:.3f}{marker}")
+        best = state["best"]
+        better = best is None or (record["val_accuracy"], -record["val_loss"]) > (best["val_accuracy"],
+                                                                                 -best["val_loss"])
+        if better:
+            state["best"] = {k: record[k] for k in ("step", "epoch", "val_loss", "val_accuracy")}
+            best_state = {k: v.detach().clone() for k, v in trainable.state_dict().items()}
+        tqdm.write(f"step {record['step']}: train loss {record['train_loss']:.3f}, val loss {record['val_loss']:.3f}, "
+                   f"val accuracy {record['val_accuracy']:.3f}" + (" (best)" if better else ""))
+        save()
+        since = len(state["history"]) - 1 - max(i for i, h in enumerate(state["history"])
+                                                if h["step"] == state["best"]["step"])
+        return bool(patience) and since >= patience
 
+    stop_on_sigterm()
     lm.train()
+    bar = tqdm(total=total_steps, initial=state["step"], desc="narrator", unit="step", dynamic_ncols=True)
     try:
-        for epoch in range(1, epochs + 1):
-            order = torch.randperm(len(train_set), generator=gen).tolist()
-            bar = tqdm(range(0, len(order), batch), desc=f"epoch {epoch}/{epochs}", unit="step", dynamic_ncols=True)
-            for i in bar:
-                # warm-up over 10 steps, then linear decay to 10% by the last epoch or the time budget
-                frac = max(step / (epochs * steps_per_epoch), (time.time() - t_train) / (minutes * 60))
-                for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
-                    g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
-                idx = order[i:i + batch]
-                with torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=bf16):
-                    loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
-                optimizer.step()
-                step += 1
-                losses.append(loss.item())
-                bar.set_postfix(loss=f"{loss.item():.3f}")
-                if step % val_every == 0:
-                    validate(epoch)
-                if time.time() > deadline:
-                    stopped = "time budget"
-                    break
-            bar.close()
-            if stopped != "epochs":
+        if state["best"] is None:
+            validate()  # the untrained state: a later state must beat it
+        while state["step"] < total_steps:
+            if time.time() - t_run > budget:
+                state["stopped"] = "time budget"
+                break
+            step = state["step"]
+            # warm-up over 10 steps, then linear decay to 10% by the last step or the time budget
+            frac = max(step / total_steps, (time.time() - t_run) / budget)
+            for g, base in zip(optimizer.param_groups, base_lrs, strict=True):
+                g["lr"] = base * min(1.0, (step + 1) / 10) * max(0.1, 1 - 0.9 * frac)
+            idx = torch.multinomial(weights, batch, replacement=True, generator=gen).tolist()
+            with torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=bf16):
+                loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
+            optimizer.step()
+            state["step"] += 1
+            state["train_seconds"] = time.time() - t_run
+            losses.append(loss.item())
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+            if state["step"] % val_every == 0 and validate():
+                state["stopped"] = "converged"
                 break
         if losses:  # steps since the last validation
-            validate(epoch)
+            validate()
     except KeyboardInterrupt:
-        stopped = "interrupted"
-        print("interrupted: writing the bundle with the best checkpoint so far", file=sys.stderr)
-    with torch.no_grad():
-        params = dict(lm.named_parameters())
-        for k, v in best_state.items():
-            params[k].copy_(v)
+        state["stopped"] = "interrupted"
+        save()
+        print(f"interrupted: checkpoint in {ckpt}; writing the bundle with the best state so far", file=sys.stderr)
+    bar.close()
+    trainable.load_state_dict(best_state)
     lm.projector = lm.projector.folded()
     lm.eval()
     verifier_spec = VerifierSpec("base")  # zero-shot: multiple choice, the backbone has no judge skill
     if verifier is not None:
         lm.load_adapter(verifier, "verifier")
         verifier_spec = trained_spec(meta, choice_method)
-    info = {"data": str(data), "data_sha256": sha256_file(data), "world_model": str(world_model), "oracle": oracle,
-            "seed": seed, "split_seed": split_seed,
-            "epochs_run": history[-1]["epoch"] if history else 0, "steps": step, "stopped": stopped,
-            "batch": batch, "lr": lr, "bf16_steps": bf16,
-            "projector_lr": projector_lr, "best": best, "history": history, "task": train_set.task,
+    info = {**settings, "data_sha256": sha256_file(data), "steps": state["step"], "stopped": state["stopped"],
+            "epochs_run": round(state["step"] / steps_per_epoch, 2), "bf16_steps": bf16, "best": state["best"],
+            "history": state["history"], "task": train_set.task,
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
     Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
                  action_horizon=int(train_set.extra.get("horizon", 64)), verifier=verifier_spec, extra=info)
@@ -228,6 +285,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the dataset's train/val/test episode split (the world model's)")
+    p.add_argument("--balance", type=float, default=0.5,
+                   help="class-balanced sampling: window weight count(category)**-BALANCE (0 uniform, 1 equal)")
+    p.add_argument("--patience", type=int, help="stop after this many validations without a better one")
+    p.add_argument("--checkpoint", type=Path, help="checkpoint directory (default: OUT.checkpoint beside the bundle)")
+    p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing checkpoint")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--precision", choices=PRECISIONS, default="auto",
@@ -240,9 +302,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
                      args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
-                     args.choice_method, args.val_every, args.precision, args.split_seed)
+                     args.choice_method, args.val_every, args.precision, args.split_seed, args.balance,
+                     args.patience, args.checkpoint, args.resume)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"best val loss {info['best']['val_loss']:.3f} at epoch {info['best']['epoch']}; wrote bundle {args.out}")
+    b = info["best"]
+    print(f"{info['stopped']} after {info['steps']} steps; best at step {b['step']}: val accuracy "
+          f"{b['val_accuracy']:.3f}, val loss {b['val_loss']:.3f}; wrote bundle {args.out}")
     return 0

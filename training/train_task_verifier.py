@@ -22,41 +22,21 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import signal
 import sys
 import time
 from pathlib import Path
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
 from models.backbone import PRECISIONS, bf16_steps
-from training.checkpoint import load_checkpoint, save_checkpoint
+from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
 from training.verifier_corpus import contrast_groups, judge_items
 
 OBJECTIVES = ("bce", "pairwise")
-
-
-class Trainable(nn.Module):
-    """The trainable tensors of a model, for checkpoints (the frozen ones come from their files)."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.params = {k: v for k, v in model.named_parameters() if v.requires_grad}
-
-    def state_dict(self, *args, **kwargs):
-        return {k: v.detach() for k, v in self.params.items()}
-
-    def load_state_dict(self, state, strict: bool = True):
-        if set(state) != set(self.params):
-            raise ValueError(f"checkpoint: {len(set(state) ^ set(self.params))} tensor names differ from the model's")
-        with torch.no_grad():
-            for k, v in state.items():
-                self.params[k].copy_(v)
 
 
 class CrossEncoderRecipe:
@@ -163,10 +143,6 @@ def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600) -> 
     return calibration
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: float = 60.0, lr: float = 1e-4,
           groups_per_step: int = 4, judge_per_step: int = 4, judge_from: int = 0, objective: str = "pairwise",
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
@@ -201,8 +177,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
     judges = judge_items("train", 1 << 30, rng_tag)
 
-    # a background job ignores Ctrl-C's SIGINT; `kill` (SIGTERM) stops it as cleanly
-    signal.signal(signal.SIGTERM, _interrupt)
+    stop_on_sigterm()
     bar = tqdm(total=steps, initial=state["step"], desc=kind, unit="step", dynamic_ncols=True)
     budget_end = time.time() + minutes * 60 - state["train_seconds"]
     last_ckpt, t_start = time.time(), time.time() - state["train_seconds"]

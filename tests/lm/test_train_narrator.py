@@ -109,8 +109,10 @@ def trained_bundle(dataset, world_model_dir, tiny_bundle, tmp_path_factory):
 def test_train_narrator_writes_a_bundle_that_loads_and_narrates(trained_bundle):
     b = Bundle.load(trained_bundle, device="cpu")
     training = b.manifest["training"]
-    assert training["epochs_run"] == 2 and len(training["history"]) == 2
-    assert training["best"]["val_loss"] <= min(h["val_loss"] for h in training["history"]) + 1e-9
+    # the untrained state, then one validation per epoch
+    assert training["epochs_run"] == 2 and [h["step"] for h in training["history"]] == [0, 2, 4]
+    best = max(training["history"], key=lambda h: (h["val_accuracy"], -h["val_loss"]))
+    assert training["best"] == {k: best[k] for k in ("step", "epoch", "val_loss", "val_accuracy")}
     assert training["history"][-1]["train_loss"] < 12.0  # learning, from ~ln(49152) = 10.8 at random
     assert b.manifest["verifier"]["kind"] == "base" and b.manifest["lm"]["verifier_adapter"] is None
     assert set(training["split"]["test"]).isdisjoint(training["split"]["train"])
@@ -135,6 +137,45 @@ def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(t
         assert 0.0 <= report[kind]["gt_accuracy"] <= 1.0
         assert {e["category"] for e in report[kind]["examples"]} <= set(NARR)
     assert "FOREWARN (trained on imagined, evaluated on imagined latents)" in result["table"]
+
+
+def narrator_args(dataset, world_model_dir, tiny_bundle, out, *extra):
+    parser = argparse.ArgumentParser()
+    train_narrator.add_arguments(parser)
+    return parser.parse_args(["--data", str(dataset), "--world-model", str(world_model_dir), "--out", str(out),
+                              "--backbone", str(tiny_bundle / BACKBONE_DIR), "--epochs", "2", "--batch", "4", *extra])
+
+
+def test_a_run_stopped_by_its_time_budget_resumes_where_it_stopped(dataset, world_model_dir, tiny_bundle, tmp_path):
+    out = tmp_path / "bundle"
+    assert train_narrator.run(narrator_args(dataset, world_model_dir, tiny_bundle, out, "--minutes", "1e-6")) == 0
+    first = Bundle.read_manifest(out)["training"]
+    assert first["stopped"] == "time budget" and first["steps"] == 0
+    assert (tmp_path / "bundle.checkpoint" / "state.json").is_file()
+    assert train_narrator.run(narrator_args(dataset, world_model_dir, tiny_bundle, out)) == 0
+    second = Bundle.read_manifest(out)["training"]
+    assert second["stopped"] == "epochs" and second["steps"] == 4
+    assert second["history"][0] == first["history"][0] and [h["step"] for h in second["history"]] == [0, 2, 4]
+
+
+def test_class_balanced_sampling_draws_a_minority_outcome_more_often():
+    cats = ["rim"] * 9 + ["handle"]
+    for power, handle_share in ((0.0, 0.1), (0.5, 0.25), (1.0, 0.5)):
+        w = train_narrator.balanced_weights(cats, power)
+        assert float(w[-1] / w.sum()) == pytest.approx(handle_share)
+
+
+def test_a_world_model_that_trained_on_the_narrators_test_episodes_is_refused(dataset, world_model_dir, tmp_path):
+    from training.data import DataFileError, dataset_splits, load_episodes
+
+    splits = {k: [e.name for e in v] for k, v in dataset_splits(load_episodes(dataset)).items()}
+    wm = tmp_path / "wm"
+    wm.mkdir()
+    (wm / "training_report.json").write_text(json.dumps({"split": {"train": splits["train"]}}))
+    train_narrator.check_world_model_held_out(wm, splits["test"])  # its own split: fine
+    (wm / "training_report.json").write_text(json.dumps({"split": {"train": splits["train"] + splits["test"][:1]}}))
+    with pytest.raises(DataFileError, match="trained on 1 of the narrator's test episodes"):
+        train_narrator.check_world_model_held_out(wm, splits["test"])
 
 
 def test_a_missing_dataset_is_reported_not_a_traceback(world_model_dir, tmp_path, capsys):
