@@ -249,15 +249,22 @@ async def healthz():
     return {"status": "ok"}
 
 
-@ops.get("/readyz", summary="readiness: 200 once the bundle is loaded and warmed up",
-         responses={503: {"description": "loading, failed or shutting down"}})
+@ops.get("/readyz", summary="readiness: 200 once the bundle is loaded and warmed up and, with zenoh on, the "
+         "zenoh bridge is open", responses={503: {"description": "loading, failed or shutting down; `not_ready` "
+                                                  "names the parts (engine, zenoh)"}})
 async def readyz(request: Request, engine: EngineDep, settings: SettingsDep):
     bridge = request.app.state.bridge
     zenoh_state = bridge.status() if bridge is not None else {"state": "off" if not settings.zenoh else "idle"}
     p = engine.unavailable()
-    if p is None:
+    not_ready = [part for part, ok in (("engine", p is None),
+                                       ("zenoh", zenoh_state["state"] in ("open", "off"))) if not ok]
+    if not not_ready:
         return {"status": "ready", "bundle": engine.spec.bundle_id, "zenoh": zenoh_state}
-    doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state}
+    if p is None:  # the model serves HTTP already; robots on zenoh would find nobody yet
+        detail = f"the zenoh bridge is {zenoh_state['state']}" + (f": {zenoh_state['error']}"
+                                                                 if zenoh_state.get("error") else "")
+        p = Problem(503, "not-ready", detail, headers={"Retry-After": str(settings.retry_after_s)})
+    doc = {**p.to_dict(instance="/readyz"), "state": engine.state, "zenoh": zenoh_state, "not_ready": not_ready}
     return Response(codec.encode_json(doc), status_code=503, media_type=codec.PROBLEM_JSON, headers=p.headers)
 
 

@@ -13,6 +13,7 @@ TITLES = {
     404: "Not found",
     405: "Method not allowed",
     408: "Request timeout",
+    409: "Conflict",
     413: "Payload too large",
     415: "Unsupported media type",
     422: "Invalid request",
@@ -79,3 +80,14 @@ class ModelUnavailable(Problem):
 class DeadlineExceeded(Problem):
     def __init__(self, deadline_ms: float):
         super().__init__(504, "deadline-exceeded", f"no answer within the deadline of {deadline_ms:g} ms")
+
+
+class Superseded(Problem):
+    def __init__(self, newer: str):
+        super().__init__(409, "superseded", f"replaced by the robot's newer request {newer} before it started")
+
+
+class OwnerSilent(Problem):
+    def __init__(self, owner: str):
+        super().__init__(504, "deadline-exceeded", f"replica {owner}, which owned this request, did not answer "
+                         "within its deadline (it may be hung); answered by a stand-in replica")

@@ -39,6 +39,9 @@ class Metrics:
         self.ready = Gauge("forewarn_ready", "1 when the bundle is loaded and warmed up", registry=r)
         self.superseded = Counter("forewarn_superseded", "Pub/sub steer requests replaced by a newer one "
                                   "before they started", registry=r)
+        self.takeovers = Counter("forewarn_takeovers", "Pub/sub steer requests this replica answered for a "
+                                 "silent owner (answered), or whose late answer it left to a stand-in (left)",
+                                 ["role"], registry=r)
         self._lock = threading.Lock()
         self._started = time.time()
         self._timings: deque[tuple[float, dict]] = deque(maxlen=WINDOW)  # (wall time, timings_ms)

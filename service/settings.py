@@ -102,9 +102,24 @@ class Settings(ModelSettings):
     zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/0.0.0.0:7447"])
     zenoh_connect: list[str] = Field(default_factory=list)
     zenoh_multicast_scouting: bool = True
+    zenoh_config: Path | None = Field(None, description="a zenoh JSON5 configuration file for the service's "
+                                      "session (TLS, mutual TLS, access control, ...); the FOREWARN_ZENOH_MODE, "
+                                      "_LISTEN, _CONNECT and _MULTICAST_SCOUTING settings given explicitly "
+                                      "override its keys")
     zenoh_prefix: str = "forewarn"
     server_id: str = Field(default_factory=default_server_id)
     stats_interval_s: float = Field(2.0, gt=0)
+    takeover_margin_s: float = Field(0.5, gt=0, le=10, description="a pub/sub request that its owner has not "
+                                     "answered by its deadline + this is answered by the next replica")
+    zenoh_retry_s: float = Field(5.0, gt=0, description="a zenoh session that failed to open is retried this "
+                                 "often (readiness waits for it)")
+
+    @field_validator("zenoh_config")
+    @classmethod
+    def _config_file(cls, v: Path | None) -> Path | None:
+        if v is not None and not v.is_file():
+            raise ValueError(f"zenoh_config: no file at {v}")
+        return v
 
     @field_validator("zenoh_prefix")
     @classmethod

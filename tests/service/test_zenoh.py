@@ -1,5 +1,6 @@
 """The zenoh bridge with two (and more) real sessions on loopback: queryables, reply_err, pub/sub with
-newest-wins, liveliness tokens, stats, and client failover between replicas."""
+newest-wins, liveliness tokens, stats, client failover between replicas, payloads without an encoding,
+and readiness that waits for the bridge."""
 
 from __future__ import annotations
 
@@ -7,12 +8,16 @@ import json
 import threading
 import time
 
+import httpx
 import numpy as np
 import pytest
 import zenoh
 from forewarn_client import Client, ServerError, codec
+from forewarn_client.client import read_result_attachment, zenoh_config
 
-from service.zenoh_bridge import ZenohBridge, zenoh_config
+from service.app import create_app
+from service.zenoh_bridge import ZenohBridge
+from tests.service.conftest import service_settings
 
 
 @pytest.fixture(scope="module")
@@ -25,16 +30,18 @@ def zclient(server):
 
 @pytest.fixture(scope="module")
 def session(server):
-    s = zenoh.open(zenoh_config("peer", [], [server.zenoh_endpoint], False))
+    s = zenoh.open(zenoh_config(mode="peer", connect=[server.zenoh_endpoint], multicast_scouting=False))
     time.sleep(0.3)
     yield s
     s.close()
 
 
-def _get(session, key: str, payload: bytes | None, encoding: str = codec.MSGPACK):
+def _get(session, key: str, payload: bytes | None, encoding: str | None = codec.MSGPACK):
     kwargs = {"timeout": 20.0}
     if payload is not None:
-        kwargs.update(payload=payload, encoding=zenoh.Encoding(encoding))
+        kwargs["payload"] = payload
+    if payload is not None and encoding is not None:
+        kwargs["encoding"] = zenoh.Encoding(encoding)
     replies = list(session.get(key, **kwargs))
     assert len(replies) == 1
     return replies[0]
@@ -67,6 +74,36 @@ def test_shared_any_key_and_json_payloads(session, rng, make):
     reply = _get(session, "forewarn/any/steer", codec.encode_json(body), codec.JSON)
     assert reply.ok is not None and str(reply.ok.encoding).startswith(codec.JSON)
     assert len(json.loads(reply.ok.payload.to_bytes())["candidates"]) == 4
+
+
+def test_a_json_payload_without_an_encoding_is_answered_in_json(session, rng, make):
+    """zenoh's CLI (`z_get -p '{...}'`) sends JSON as zenoh/bytes: sniffed, and answered in JSON."""
+    body = make.steer(rng, n=6, request_id="no-encoding.1")
+    reply = _get(session, "forewarn/any/steer", b"  " + codec.encode_json(body), encoding=None)
+    assert reply.ok is not None, reply.err.payload.to_bytes()[:300]
+    assert str(reply.ok.encoding).startswith(codec.JSON)
+    answer = json.loads(reply.ok.payload.to_bytes())
+    assert answer["request_id"] == "no-encoding.1" and len(answer["candidates"]) == 4
+    # the same for a malformed one: the 422 names a JSON problem, not "invalid msgpack"
+    reply = _get(session, "forewarn/any/steer", b'{"task": "pick"', encoding=None)
+    problem = json.loads(reply.err.payload.to_bytes())
+    assert problem["status"] == 422 and "msgpack" not in problem["detail"], problem
+
+
+def test_a_json_pubsub_request_without_an_encoding_gets_a_json_result(session, rng, make):
+    got, samples = threading.Event(), []
+    sub = session.declare_subscriber("forewarn/robots/arm-json/steer/result",
+                                     lambda sample: (samples.append(sample), got.set()))
+    try:
+        time.sleep(0.3)
+        session.put("forewarn/robots/arm-json/steer/request",
+                    codec.encode_json(make.steer(rng, n=6, request_id="arm-json.0")))
+        assert got.wait(20)
+    finally:
+        sub.undeclare()
+    assert str(samples[0].encoding).startswith(codec.JSON)
+    assert json.loads(samples[0].payload.to_bytes())["request_id"] == "arm-json.0"
+    assert read_result_attachment(samples[0].attachment) == {"request_id": "arm-json.0", "server_id": "replica-a"}
 
 
 @pytest.mark.parametrize("payload, loc", [
@@ -128,18 +165,21 @@ def test_pubsub_bad_request_publishes_a_problem(zclient, rng, make):
 
 
 def test_pubsub_newest_waiting_request_wins(server, zclient, rng, make):
+    """The first runs; 1 and 2 are replaced while they wait (each answered 409, naming its successor);
+    3 runs after the first. Every request gets exactly one answer."""
     results, errors, _ = _collect_results(zclient, "arm-3")
     body = make.steer(rng, n=12)
     superseded = lambda: server.engine.metrics.registry.get_sample_value("forewarn_superseded_total")  # noqa: E731
     before = superseded()
-    for i in range(4):  # the first runs; 1 and 2 are replaced while they wait; 3 runs after the first
+    for i in range(4):
         zclient.publish_steer("arm-3", body["task"], body["observation"], body["plans"], request_id=f"arm-3.{i}")
     end = time.monotonic() + 20
     while len(results) < 2 and time.monotonic() < end:
         time.sleep(0.05)
     time.sleep(0.5)  # nothing else may arrive
-    assert not errors
     assert [r["request_id"] for r in results] == ["arm-3.0", "arm-3.3"]
+    assert [(e.status, e.problem["request_id"]) for e in errors] == [(409, "arm-3.1"), (409, "arm-3.2")]
+    assert "arm-3.2" in errors[0].problem["detail"] and "arm-3.3" in errors[1].problem["detail"]
     assert superseded() - before == 2
 
 
@@ -182,7 +222,7 @@ def test_liveliness_discovery_and_failover_between_replicas(server, rng, make, f
         bridge.start()
         replicas.append(bridge)
     endpoints.append(f"tcp/127.0.0.1:{free_port()}")
-    hung = zenoh.open(zenoh_config("peer", [endpoints[-1]], [], False))
+    hung = zenoh.open(zenoh_config(mode="peer", listen=[endpoints[-1]], multicast_scouting=False))
     body = make.steer(rng, n=6)
     try:
         with Client.zenoh(endpoints, timeout_s=3, retries=3, backoff_s=0.05) as client:
@@ -228,3 +268,32 @@ def test_an_unreachable_zenoh_setting_leaves_http_serving(server):
     bridge.start()
     assert bridge.status()["state"] == "failed" and bridge.status()["error"]
     bridge.close()
+
+
+def test_readyz_is_503_until_the_zenoh_bridge_is_open(bundle, serve_app, free_port):
+    """zenoh on, its router not there yet: HTTP serves the model, but /readyz says 503 naming zenoh; once
+    a router listens, the bridge's retry opens it and /readyz turns 200."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = service_settings(zenoh=True, zenoh_mode="client", zenoh_connect=[endpoint], zenoh_listen=[],
+                                zenoh_retry_s=0.3, server_id="late-router")
+    srv = serve_app(create_app(settings, bundle=bundle), probe="/healthz")
+    end = time.monotonic() + 60
+    while srv.engine.state != "ready" and time.monotonic() < end:
+        time.sleep(0.05)
+    r = httpx.get(f"{srv.url}/readyz", timeout=5)
+    assert r.status_code == 503 and r.headers["retry-after"], r.text
+    doc = r.json()
+    assert doc["not_ready"] == ["zenoh"] and doc["zenoh"]["state"] == "failed" and doc["state"] == "ready"
+    assert "zenoh" in doc["detail"]
+    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint], multicast_scouting=False))
+    try:
+        end = time.monotonic() + 20
+        while httpx.get(f"{srv.url}/readyz", timeout=5).status_code != 200 and time.monotonic() < end:
+            time.sleep(0.1)
+        r = httpx.get(f"{srv.url}/readyz", timeout=5)
+        assert r.status_code == 200 and r.json()["zenoh"]["state"] == "open", r.text
+        with Client.zenoh([endpoint], mode="client", timeout_s=20, server_id="late-router") as client:
+            assert client.info()["server_id"] == "late-router"
+    finally:
+        srv.stop()
+        router.close()

@@ -34,7 +34,7 @@ def make_client(args: argparse.Namespace) -> Client:
     common = dict(api_key=api_key, timeout_s=args.timeout, retries=args.retries)
     if servers[0].startswith("zenoh:"):
         endpoints = [e for e in servers[0][len("zenoh:"):].split(",") if e]
-        return Client.zenoh(endpoints, prefix=args.prefix, **common)
+        return Client.zenoh(endpoints, prefix=args.prefix, config=args.zenoh_config, **common)
     return Client(servers, encoding=args.encoding, **common)
 
 
@@ -123,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--retries", type=int, default=3)
         p.add_argument("--encoding", choices=("msgpack", "json"), default="msgpack", help="HTTP body encoding")
         p.add_argument("--prefix", default="forewarn", help="zenoh key prefix")
+        p.add_argument("--zenoh-config", default=os.environ.get("FOREWARN_ZENOH_CONFIG"),
+                       help="zenoh JSON5 configuration file: TLS, mutual TLS, ... (default: $FOREWARN_ZENOH_CONFIG)")
     steer = commands["steer"]
     steer.add_argument("--episode", required=True, help="request file (.msgpack or .json)")
     steer.add_argument("--repeat", type=int, default=1)

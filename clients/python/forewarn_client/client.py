@@ -7,7 +7,9 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 import httpx
@@ -17,6 +19,24 @@ from . import codec
 
 RETRYABLE = (429, 503)
 NO_PUBSUB = "pub/sub needs a zenoh client (Client.zenoh(...))"
+DEADLINE_GRACE_S = 0.5  # an attempt waits this long past the request's deadline for the server's own 504
+SEEN_RESULTS = 4096  # request ids a result subscriber remembers, to drop a second result for one request
+
+
+def zenoh_config(config_file: str | Path | None = None, *, mode: str | None = None,
+                 listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
+                 multicast_scouting: bool | None = None):
+    """A zenoh session configuration: the JSON5 file (TLS, mutual TLS, access control, ...) or zenoh's
+    defaults, then each argument that is given (not None; endpoint lists: not empty) overrides its key."""
+    import zenoh
+
+    cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    for key, value in (("mode", mode), ("listen/endpoints", list(listen or []) or None),
+                       ("connect/endpoints", list(connect or []) or None),
+                       ("scouting/multicast/enabled", multicast_scouting)):
+        if value is not None:
+            cfg.insert_json5(key, json.dumps(value))
+    return cfg
 
 
 class ServerError(Exception):
@@ -43,6 +63,24 @@ def _retry_after(value: str | None) -> float | None:
         return None
 
 
+def result_attachment(request_id: str, server_id: str) -> bytes:
+    """What the service attaches to each pub/sub result: which request it answers, and who answered."""
+    return json.dumps({"request_id": request_id, "server_id": server_id}).encode()
+
+
+def read_result_attachment(attachment) -> dict:
+    try:
+        doc = json.loads(attachment.to_bytes()) if attachment is not None else {}
+    except (ValueError, UnicodeDecodeError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def _result_tag(attachment) -> str | None:
+    rid = read_result_attachment(attachment).get("request_id")
+    return rid if isinstance(rid, str) else None
+
+
 def _problem_from_bytes(data: bytes) -> dict:
     try:
         doc = json.loads(data)
@@ -60,7 +98,7 @@ class _HttpTarget:
             headers["Authorization"] = f"Bearer {api_key}"
         self._http = httpx.Client(base_url=self.name, timeout=timeout_s, headers=headers)
 
-    def call(self, endpoint: str, body: dict | None, timeout_s: float) -> dict:
+    def call(self, endpoint: str, body: dict | None, timeout_s: float, retry: bool = False) -> dict:
         try:
             if body is None:
                 r = self._http.get(f"/{endpoint}", timeout=timeout_s)
@@ -84,11 +122,15 @@ class _ZenohTarget:
         self.name = f"zenoh:{prefix}/{scope}"
         self.attachment = f"Bearer {api_key}".encode() if api_key else None
 
-    def call(self, endpoint: str, body: dict | None, timeout_s: float) -> dict:
+    def call(self, endpoint: str, body: dict | None, timeout_s: float, retry: bool = False) -> dict:
+        """`retry` on the shared key P/any asks every replica (the first answer wins): the replica that
+        zenoh routes P/any to may be the one that did not answer."""
         import zenoh
 
         key = f"{self.prefix}/{self.scope}/{endpoint}"
         kwargs: dict[str, Any] = {"timeout": timeout_s, "attachment": self.attachment}
+        if retry and self.scope == "any":
+            kwargs["target"] = zenoh.QueryTarget.ALL_COMPLETE
         if body is not None:
             kwargs.update(payload=codec.encode_msgpack(body), encoding=zenoh.Encoding(codec.MSGPACK))
         try:
@@ -114,7 +156,7 @@ class Transport(Protocol):
     kind: str  # "http" or "zenoh"
 
     def candidates(self) -> list:
-        """Targets with call(endpoint, body, timeout_s), the preferred one first."""
+        """Targets with call(endpoint, body, timeout_s, retry), the preferred one first."""
 
     def fail_over(self) -> None:
         """Prefer the next server from now on."""
@@ -275,7 +317,8 @@ class Client:
         urls = [servers] if isinstance(servers, str) else list(servers)
         self.transport = transport or HttpTransport(urls, api_key, timeout_s, encoding)
         self.timeout_s, self.retries, self.backoff_s, self.max_wait_s = timeout_s, retries, backoff_s, max_wait_s
-        self.counters = {"requests": 0, "retries": 0, "failovers": 0}  # what request() had to do
+        # what request() had to do; duplicates: pub/sub results dropped as a second answer to one request
+        self.counters = {"requests": 0, "retries": 0, "failovers": 0, "duplicates": 0}
         self._count_lock = threading.Lock()
 
     def _count(self, name: str) -> None:
@@ -283,26 +326,24 @@ class Client:
             self.counters[name] += 1
 
     @classmethod
-    def zenoh(cls, connect: Sequence[str] = (), *, listen: Sequence[str] = (), mode: str = "peer",
+    def zenoh(cls, connect: Sequence[str] = (), *, listen: Sequence[str] = (), mode: str | None = None,
               prefix: str = "forewarn", server_id: str | None = None, multicast_scouting: bool | None = None,
-              session=None, api_key: str | None = None, timeout_s: float = 30.0, retries: int = 3,
-              backoff_s: float = 0.1, max_wait_s: float = 5.0) -> Client:
+              config: str | Path | None = None, session=None, api_key: str | None = None, timeout_s: float = 30.0,
+              retries: int = 3, backoff_s: float = 0.1, max_wait_s: float = 5.0) -> Client:
         """A zenoh client. With server_id=None it follows the liveliness tokens P/servers/*, sends to
-        one live server and fails over to the next; with no live token known it asks P/any/...
-        Multicast scouting defaults to on only when no endpoint to connect to is given."""
+        one live server and fails over to the next; with no live token known it asks P/any/...;
+        server_id="any" always asks P/any/... (a retry asks every replica). `config` is a zenoh JSON5
+        file (TLS, mutual TLS, ...) that the other arguments override where given; without it the mode
+        is peer and multicast scouting is on only when no endpoint to connect to is given."""
         import zenoh
 
         own = session is None
         if own:
-            cfg = zenoh.Config()
-            cfg.insert_json5("mode", json.dumps(mode))
-            scouting = (not connect) if multicast_scouting is None else multicast_scouting
-            cfg.insert_json5("scouting/multicast/enabled", json.dumps(scouting))
-            if connect:
-                cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-            if listen:
-                cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-            session = zenoh.open(cfg)
+            if config is None:
+                mode = mode or "peer"
+                multicast_scouting = (not connect) if multicast_scouting is None else multicast_scouting
+            session = zenoh.open(zenoh_config(config, mode=mode, listen=listen, connect=connect,
+                                              multicast_scouting=multicast_scouting))
         return cls(timeout_s=timeout_s, retries=retries, backoff_s=backoff_s, max_wait_s=max_wait_s,
                    transport=ZenohTransport(session, own, prefix, server_id, api_key))
 
@@ -325,15 +366,25 @@ class Client:
     # ------------------------------------------------------------ calls
     def request(self, endpoint: str, body: dict | None = None) -> dict:
         """One call with retries: 429 and 503 wait Retry-After (503 first tries another replica),
-        transport errors move to the next replica; other errors raise at once."""
+        transport errors move to the next replica; other errors raise at once. A body's deadline_ms
+        bounds the whole call: each attempt carries the time that is left and waits at most that (plus
+        DEADLINE_GRACE_S for the server's 504), and no attempt starts after the deadline."""
         last: Exception | None = None
         self._count("requests")
+        deadline_ms = body.get("deadline_ms") if body else None
+        end = time.monotonic() + deadline_ms / 1000 if deadline_ms else None
         for attempt in range(self.retries + 1):
             if attempt:
                 self._count("retries")
+            timeout_s = self.timeout_s
+            if end is not None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                body, timeout_s = {**body, "deadline_ms": left * 1000}, min(timeout_s, left + DEADLINE_GRACE_S)
             candidates = self.transport.candidates()
             try:
-                return candidates[0].call(endpoint, body, self.timeout_s)
+                return candidates[0].call(endpoint, body, timeout_s, retry=bool(attempt))
             except ServerError as e:
                 if e.status not in RETRYABLE:
                     raise
@@ -349,7 +400,10 @@ class Client:
                     continue
                 wait = self.backoff_s * 2 ** attempt
             if attempt < self.retries:
-                time.sleep(min(wait, self.max_wait_s))
+                left = end - time.monotonic() if end is not None else self.max_wait_s
+                time.sleep(max(0.0, min(wait, self.max_wait_s, left)))
+        if end is not None and time.monotonic() >= end and not isinstance(last, ServerError):
+            raise TransportError(f"{endpoint}: no answer within the deadline of {deadline_ms:g} ms ({last})") from last
         assert last is not None
         raise last
 
@@ -394,15 +448,29 @@ class Client:
         self.transport.publish(f"robots/{robot_id}/steer/request", body)
 
     def on_steer_result(self, robot_id: str, callback: Callable[[dict | None, ServerError | None], None]):
-        """Call callback(result, None) for each result, or callback(None, ServerError) for a problem."""
+        """Call callback(result, None) for each result, or callback(None, ServerError) for a problem
+        (409: superseded by a newer request; 504: not answered within its deadline). Each request gets
+        one call: a second result for the same request id (a replica that took over from a stalled
+        owner answering alongside it) is dropped and counted in counters["duplicates"]."""
+        seen: OrderedDict[str, None] = OrderedDict()
+        lock = threading.Lock()
 
         def handle(sample) -> None:
-            data = sample.payload.to_bytes()
-            if str(sample.encoding).startswith(codec.PROBLEM_JSON):
+            data, encoding = sample.payload.to_bytes(), str(sample.encoding)
+            tag = _result_tag(sample.attachment)
+            if tag:
+                with lock:
+                    if tag in seen:
+                        self._count("duplicates")
+                        return
+                    seen[tag] = None
+                    if len(seen) > SEEN_RESULTS:
+                        seen.popitem(last=False)
+            if encoding.startswith(codec.PROBLEM_JSON):
                 problem = _problem_from_bytes(data)
                 callback(None, ServerError(int(problem.get("status", 500)), problem, server="zenoh-pubsub"))
             else:
-                callback(codec.decode_msgpack(data), None)
+                callback(codec.decode(data, encoding), None)
 
         return self.transport.subscribe(f"robots/{robot_id}/steer/result", handle)
 
