@@ -1,10 +1,13 @@
-"""`forewarn bundle`: change an existing bundle without retraining it.
+"""`forewarn bundle`: build a bundle from a dataset, or change an existing one without retraining it.
 
+    forewarn bundle build --data data/cup.hdf5 --out bundles/cup --verifier-from bundles/cup
+    forewarn bundle build --data ~/datasets/my_arm --labels labels.csv --camera top wrist --out bundles/my_arm
     forewarn bundle set-verifier --bundle bundles/cup --verifier runs/verifier/verifier_adapter
     forewarn bundle half --bundle bundles/cup        # float16 storage, half the size
 
-set-verifier gives the bundle another verifier adapter (the verifier is trained once per backbone with
-`forewarn train-verifier`, independent of the task, so a better one upgrades every bundle)."""
+build runs the whole chain (training.bundle_build; rerun the same command to resume). set-verifier gives
+the bundle another verifier adapter (the verifier is trained once per backbone with `forewarn
+train-verifier`, independent of the task, so a better one upgrades every bundle)."""
 
 from __future__ import annotations
 
@@ -18,8 +21,44 @@ from models.verifiers.cross_encoder import CONFIG_FILE as CROSS_ENCODER_CONFIG
 from models.verifiers.local import TRAINED_CHOICE_METHOD
 
 
+def _build_arguments(b: argparse.ArgumentParser) -> None:
+    from models.backbone import DEFAULT_BACKBONE
+    from models.world_model import PRESETS
+
+    b.add_argument("--data", type=Path, required=True, help="a robomimic-style HDF5 file or a LeRobot dataset folder")
+    b.add_argument("--out", type=Path, required=True, help="the bundle directory to write")
+    b.add_argument("--work", type=Path, help="intermediate files, checkpoints, report (default: runs/<out name>)")
+    lab = b.add_mutually_exclusive_group()
+    lab.add_argument("--labels", type=Path, help="narration segments: a .csv or .jsonl of episode,start,end,narration")
+    lab.add_argument("--labels-from", metavar="MODULE:FUNCTION",
+                     help="a function that returns an episode's segments (called with a training.data.Episode)")
+    b.add_argument("--skip-unlabeled", action="store_true", help="leave episodes without segments out")
+    b.add_argument("--camera", dest="cameras", nargs="+", help="LeRobot cameras by key or last part (default: all)")
+    b.add_argument("--proprio-key", default="observation.state", help="LeRobot feature of the proprio state")
+    b.add_argument("--action-key", default="action", help="LeRobot feature of the actions")
+    b.add_argument("--task", help="the dataset's task name (default: the LeRobot folder's name)")
+    b.add_argument("--preset", choices=sorted(PRESETS), default="small", help="world-model preset")
+    b.add_argument("--wm-steps", type=int, help="world-model gradient steps (default: the preset's)")
+    b.add_argument("--wm-minutes", type=float, help="world-model time budget")
+    b.add_argument("--backbone", default=DEFAULT_BACKBONE, help="narrator LM: built-in name or a local HF directory")
+    b.add_argument("--narrator-epochs", type=int, default=10)
+    b.add_argument("--narrator-minutes", type=float, default=15.0, help="narrator time budget (training only)")
+    b.add_argument("--narrator-batch", type=int, default=8)
+    b.add_argument("--val-every", type=int, help="narrator validation every N steps (default: once per epoch)")
+    b.add_argument("--verifier-from", type=Path, nargs="+", default=[],
+                   help="reuse a verifier: a bundle (its verifier adapter and cross-encoder), a train-task-verifier "
+                        "run, or a train-verifier adapter")
+    b.add_argument("--train-verifier", action="store_true", help="train a cross-encoder verifier (slow: ~70 min CPU)")
+    b.add_argument("--verifier-steps", type=int, default=3000)
+    b.add_argument("--verifier-minutes", type=float, default=60.0)
+    b.add_argument("--seed", type=int, default=0, help="seed of every stage and of the episode split")
+    b.add_argument("--threads", type=int, help="torch CPU threads")
+    b.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", required=True)
+    _build_arguments(sub.add_parser("build", help="dataset + labels -> world model, narrator, verifier, bundle"))
     sv = sub.add_parser("set-verifier", help="replace the bundle's verifier adapter")
     sv.add_argument("--verifier", type=Path, required=True,
                     help="a train-verifier adapter directory, or a train-cross-encoder verifier directory")
@@ -31,7 +70,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--out", type=Path, help="where to write the new bundle (default: replace --bundle)")
 
 
+def run_build(args: argparse.Namespace) -> int:
+    from training.bundle_build import BuildOptions, build, summary
+    from training.data import DataFileError
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    options = {k: v for k, v in vars(args).items() if k not in ("action", "threads")}
+    options["work"] = args.work or Path("runs") / args.out.name
+    try:
+        report = build(BuildOptions(**options))
+    except (DataFileError, BundleError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary(report))
+    print(f"report: {options['work']}/report.json; serve it: forewarn serve --bundle {args.out}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.action == "build":
+        return run_build(args)
     out = args.out or args.bundle
     try:
         if args.action == "set-verifier" and (args.verifier / CROSS_ENCODER_CONFIG).is_file():

@@ -1,0 +1,98 @@
+"""`forewarn bundle build` end to end: a LeRobot v3.0 folder and a labels CSV -> world model (tiny
+preset), narrator (the tiny Llama with SmolLM2's tokenizer), a verifier reused from another bundle ->
+a bundle that `forewarn serve` serves; a rerun resumes instead of retraining."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.harness import ServerProcess
+from models.bundle import BACKBONE_DIR, Bundle
+from service.cli import main as forewarn
+from tests.lm.lerobot_layout import write_lerobot
+
+NARRATIONS = ["The robot grasps the mug by its handle and lifts it.",
+              "The robot grasps the mug by the rim and lifts it.",
+              "The gripper pushes the mug over."]
+
+
+def build_args(data, labels, out, work, tiny_bundle, *extra):
+    return ["bundle", "build", "--data", str(data), *(["--labels", str(labels)] if labels else []), "--out", str(out),
+            "--work", str(work), "--preset", "tiny", "--wm-steps", "4", "--backbone", str(tiny_bundle / BACKBONE_DIR),
+            "--narrator-epochs", "1", "--narrator-batch", "2", "--threads", "2", *extra]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("robot") / "my_arm"
+    write_lerobot(root, "v3.0", episodes=8, per_file=4)
+    labels = root.parent / "labels.csv"
+    labels.write_text("episode,start,end,narration\n" + "".join(
+        f"{e},0,64,{NARRATIONS[e % 3]}\n" for e in range(8)))
+    return root, labels
+
+
+@pytest.fixture(scope="module")
+def built(dataset, tiny_bundle, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("build")
+    out, work = tmp / "bundles" / "my_arm", tmp / "work"
+    args = build_args(*dataset, out, work, tiny_bundle, "--verifier-from", str(tiny_bundle))
+    assert forewarn(args) == 0
+    return {"out": out, "work": work, "args": args}
+
+
+def test_build_writes_a_bundle_for_the_datasets_cameras_and_a_report(built):
+    manifest = Bundle.read_manifest(built["out"])
+    assert manifest["observation"]["cameras"] == ["front", "wrist"] and manifest["observation"]["image_size"] == 64
+    assert manifest["action"] == {**manifest["action"], "dim": 8, "horizon": 64}
+    assert manifest["verifier"]["kind"] == "verifier" and manifest["lm"]["verifier_adapter"]  # reused
+    assert manifest["training"]["task"] == "my_arm"
+    report = json.loads((built["work"] / "report.json").read_text())
+    assert report["world_model"]["steps"] == 4 and np.isfinite(report["world_model"]["val_loss"])
+    assert np.isfinite(report["narrator"]["best"]["val_loss"]) and report["narrator"]["stopped"] == "epochs"
+    accuracy = report["narration_accuracy"]
+    test_windows = len(manifest["training"]["split"]["test"])
+    assert accuracy["metric"] == "nearest label" and accuracy["windows"] == test_windows >= 1
+    assert 0.0 <= accuracy["imagined"] <= 1.0
+    assert report["sizes_mb"]["bundle"] > 0 and set(report["stage_seconds"]) == {
+        "import", "labels", "world model", "narrator", "narration accuracy"}
+
+
+def test_a_rerun_reuses_every_finished_stage(built, capsys):
+    before = Bundle.read_manifest(built["out"])["id"]
+    assert forewarn(built["args"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("done in an earlier run, reused") == 5
+    assert Bundle.read_manifest(built["out"])["id"] == before
+
+
+def test_the_built_bundle_is_served_and_steers(built):
+    from forewarn_client import Client
+
+    server = ServerProcess(built["out"], server_id="built").start()
+    try:
+        server.wait_ready(180)
+        rng = np.random.default_rng(0)
+        observation = {"images": {c: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for c in ("front", "wrist")},
+                       "proprio": rng.normal(size=8).astype(np.float32)}
+        plans = rng.normal(size=(6, 64, 8)).astype(np.float32)
+        with Client(server.url) as client:
+            reply = client.steer("pick up the mug by its handle", observation, plans, k=2)
+    finally:
+        server.stop()
+    assert reply["plan"].shape == (64, 8) and 0 <= reply["chosen"] < len(reply["candidates"]) <= 2
+    assert all(isinstance(c["narration"], str) for c in reply["candidates"])
+
+
+def test_an_unlabelled_dataset_or_a_bad_label_stops_before_training(dataset, tiny_bundle, tmp_path, capsys):
+    root, _ = dataset
+    assert forewarn(build_args(root, None, tmp_path / "b", tmp_path / "w", tiny_bundle)) == 2
+    assert "demo_0 has no narrated segments; give narration labels (--labels)" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("episode,start,end,narration\n9,0,64,lifts it\n")
+    assert forewarn(build_args(root, bad, tmp_path / "b", tmp_path / "w", tiny_bundle)) == 2
+    assert "episode 'demo_9' is not in the dataset" in capsys.readouterr().err
+    assert not (tmp_path / "w" / "world_model").exists()

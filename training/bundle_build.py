@@ -1,0 +1,269 @@
+"""`forewarn bundle build`: the whole chain from a dataset and narration labels to a bundle to serve:
+data (a robomimic-style HDF5 file, or a LeRobot folder imported to one) -> labels -> world model ->
+verifier (reused or trained) -> VQA set + narrator, written as the bundle -> report.
+
+Every stage records its inputs and result in <work>/build.json; a rerun of the same command skips the
+finished stages, and the world model and a trained verifier resume from their checkpoints."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from models.backbone import DEFAULT_BACKBONE
+from models.bundle import Bundle, BundleError
+from models.verifiers.cross_encoder import BUNDLE_DIR as CROSS_ENCODER_DIR
+from models.verifiers.cross_encoder import CONFIG_FILE as CROSS_ENCODER_CONFIG
+from models.verifiers.local import META_FILE
+from training import labels as labelling
+from training.data import DataFileError
+
+
+@dataclass
+class BuildOptions:
+    data: Path  # HDF5 file or LeRobot folder
+    out: Path  # the bundle directory
+    work: Path  # intermediate files, checkpoints, build.json, report.json
+    labels: Path | None = None
+    labels_from: str | None = None  # "module:function"
+    skip_unlabeled: bool = False
+    cameras: list[str] | None = None
+    proprio_key: str = "observation.state"
+    action_key: str = "action"
+    task: str | None = None
+    preset: str = "small"
+    wm_steps: int | None = None
+    wm_minutes: float | None = None
+    backbone: str = DEFAULT_BACKBONE
+    narrator_epochs: int = 10
+    narrator_minutes: float = 15.0
+    narrator_batch: int = 8
+    val_every: int | None = None
+    verifier_from: list[Path] = field(default_factory=list)
+    train_verifier: bool = False
+    verifier_steps: int = 3000
+    verifier_minutes: float = 60.0
+    seed: int = 0
+    device: str | None = None
+    progress: bool = True
+
+
+class Stages:
+    """build.json: per stage the inputs it ran with and its result; a stage whose inputs are unchanged
+    is not run again."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.state = json.loads(path.read_text()) if path.is_file() else {}
+
+    def run(self, name: str, inputs: dict, fn):
+        done = self.state.get(name)
+        if done and done["inputs"] == inputs:
+            print(f"== {name}: done in an earlier run, reused", flush=True)
+            return done["result"]
+        print(f"== {name}", flush=True)
+        t0 = time.time()
+        result = fn()
+        self.state[name] = {"inputs": inputs, "result": result, "seconds": round(time.time() - t0, 1)}
+        self.path.write_text(json.dumps(self.state, indent=2, default=str))
+        return result
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _size_mb(path: Path) -> float:
+    files = [path] if path.is_file() else [f for f in path.rglob("*") if f.is_file()]
+    return round(sum(f.stat().st_size for f in files) / 1e6, 1)
+
+
+def prepare_data(o: BuildOptions, stages: Stages) -> Path:
+    """The labelled HDF5 file the trainers read."""
+    from models.world_model import WorldModelConfig
+
+    src = Path(o.data)
+    if src.is_dir():
+        from training.lerobot import import_lerobot
+
+        imported = o.work / "imported.hdf5"
+        settings = {"data": str(src.resolve()), "cameras": o.cameras, "proprio_key": o.proprio_key,
+                    "action_key": o.action_key, "task": o.task,
+                    "image_size": WorldModelConfig.preset(o.preset).image_size}
+        stages.run("import", settings, lambda: import_lerobot(src, imported, progress=o.progress,
+                                                             **{k: v for k, v in settings.items() if k != "data"}))
+        src = imported
+    elif not src.is_file():
+        raise DataFileError(f"{src}: no such file or folder")
+    if o.labels is None and o.labels_from is None:
+        labelling.check_narrated(src)
+        return src
+    rows = (labelling.read_label_file(o.labels) if o.labels is not None
+            else labelling.compute_labels(labelling.label_function(o.labels_from), src))
+    segments = labelling.check_labels(rows, labelling.episode_lengths(src), o.skip_unlabeled)
+    labelled = o.work / "data.hdf5"
+    stages.run("labels", {"data": _file_digest(src), "segments": _digest(segments)},
+               lambda: {"episodes": len(segments), "segments": sum(map(len, segments.values())),
+                        "file": str(labelling.write_labelled(src, labelled, segments))})
+    return labelled
+
+
+def resolve_verifier(o: BuildOptions, stages: Stages) -> tuple[Path | None, Path | None]:
+    """(train-verifier LoRA adapter directory or None, cross-encoder directory or None) from the
+    --verifier-from sources (a bundle, a train-task-verifier run or its verifier/, a train-verifier
+    adapter) and, when asked, a cross-encoder trained here."""
+    lora, cross = None, None
+    for source in map(Path, o.verifier_from):
+        if (source / "bundle.json").is_file():
+            manifest = Bundle.read_manifest(source)
+            if manifest["lm"].get("verifier_adapter"):
+                lora = _adapter_with_prompts(source / manifest["lm"]["verifier_adapter"], manifest,
+                                             o.work / "verifier_adapter")
+            if manifest["verifier"].get("kind") == "cross_encoder":
+                cross = source / manifest["verifier"].get("dir", CROSS_ENCODER_DIR)
+        elif (source / CROSS_ENCODER_CONFIG).is_file() or (source / "verifier" / CROSS_ENCODER_CONFIG).is_file():
+            cross = source if (source / CROSS_ENCODER_CONFIG).is_file() else source / "verifier"
+        elif (source / META_FILE).is_file():
+            lora = source
+        else:
+            raise BundleError(f"--verifier-from {source}: not a bundle, a train-task-verifier run or a "
+                              f"train-verifier adapter (no bundle.json, {CROSS_ENCODER_CONFIG} or {META_FILE})")
+    if o.train_verifier:
+        from training import train_task_verifier
+
+        run_dir = o.work / "verifier"
+
+        def train() -> dict:
+            report = train_task_verifier.train(out=run_dir, steps=o.verifier_steps, minutes=o.verifier_minutes,
+                                               seed=o.seed, device=o.device or "cpu")
+            if report["step"] < o.verifier_steps and report["train_seconds"] < o.verifier_minutes * 60 - 1:
+                raise KeyboardInterrupt  # stopped early by the user: resume on the next run
+            return {"step": report["step"], "best": report["best"]}
+
+        stages.run("verifier", {"steps": o.verifier_steps, "minutes": o.verifier_minutes, "seed": o.seed}, train)
+        cross = run_dir / "verifier"
+    return lora, cross
+
+
+def _adapter_with_prompts(adapter: Path, manifest: dict, out: Path) -> Path:
+    """A bundle's verifier adapter as a train-verifier directory: the adapter and the prompts it was
+    trained with (the narrator must share them), which the bundle keeps in its manifest."""
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(adapter, out)
+    prompts = manifest["lm"].get("prompts") or {}
+    prior = manifest["verifier"].get("position_prior", {}) if manifest["verifier"]["kind"] == "verifier" else {}
+    (out / META_FILE).write_text(json.dumps({"prompts": prompts, "position_prior": prior}))
+    return out
+
+
+def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int = 50) -> dict:
+    """Held-out narration accuracy of the bundle on its test episodes, from imagined latents. For the
+    simulator's tasks, the category the narration names (as `forewarn eval narration`); for any other
+    dataset, whether the label nearest the narration is the segment's own (its category when the
+    labels give one)."""
+    from training.narration_categories import narration_category
+
+    segments = [s for segs in labelling.dataset_segments(data).values() for s in segs]
+    task = Bundle.read_manifest(bundle_dir).get("training", {}).get("task", "")
+    try:
+        narration_category(task, segments[0].get("phase", ""), "")
+    except ValueError:
+        return _label_accuracy(bundle_dir, data, segments)
+    from training.evaluate import narration_report
+
+    report = narration_report(bundle_dir, data, max_episodes)
+    return {"metric": "category", "windows": report["windows"], "imagined": report["imagined"]["gt_accuracy"],
+            "oracle": report["oracle"]["gt_accuracy"]}
+
+
+def _label_accuracy(bundle_dir: Path, data: Path, segments: list[dict]) -> dict:
+    import difflib
+
+    from training.vqa import held_out_narrated
+
+    label = {s.get("canonical_narration") or s["narration"]: s.get("category") or s["narration"] for s in segments}
+    vocabulary = sorted(label)
+
+    def nearest(text: str) -> str:
+        return max(vocabulary, key=lambda v: difflib.SequenceMatcher(None, text.lower(), v.lower()).ratio())
+
+    test, texts = held_out_narrated(Bundle.load(bundle_dir), data)
+    hits = [label[nearest(t)] == label[true] for t, true in zip(texts, test.narrations, strict=True)]
+    return {"metric": "nearest label", "windows": len(hits), "imagined": sum(hits) / max(len(hits), 1),
+            "examples": [{"true": a, "narrated": b} for a, b in list(zip(test.narrations, texts, strict=True))[:4]]}
+
+
+def build(o: BuildOptions) -> dict:
+    from training import train_narrator, train_world_model
+
+    t0 = time.time()
+    o.work.mkdir(parents=True, exist_ok=True)
+    stages = Stages(o.work / "build.json")
+    data = prepare_data(o, stages)
+    data_id = _file_digest(data)
+    wm_dir = o.work / "world_model"
+
+    def world_model() -> dict:
+        report = train_world_model.train(data=data, out=wm_dir, preset=o.preset, steps=o.wm_steps, seed=o.seed,
+                                         split_seed=o.seed, minutes=o.wm_minutes, device=o.device,
+                                         progress=o.progress)
+        history = report.get("history") or [{}]
+        return {"steps": history[-1].get("step"), "val_loss": history[-1].get("val_loss"),
+                "open_loop_mse": report.get("open_loop_mean")}
+
+    wm = stages.run("world model", {"data": data_id, "preset": o.preset, "steps": o.wm_steps,
+                                    "minutes": o.wm_minutes, "seed": o.seed}, world_model)
+    lora, cross = resolve_verifier(o, stages)
+
+    def narrator() -> dict:
+        info = train_narrator.train(data=data, world_model=wm_dir, out=o.out, verifier=lora, backbone=o.backbone,
+                                    minutes=o.narrator_minutes, epochs=o.narrator_epochs, batch=o.narrator_batch,
+                                    seed=o.seed, split_seed=o.seed, device=o.device, val_every=o.val_every,
+                                    checkpoint=o.work / "narrator_checkpoint")
+        if info["stopped"] == "interrupted":  # the bundle holds the best so far; a rerun resumes
+            raise KeyboardInterrupt
+        if cross is not None:
+            Bundle.with_cross_encoder(o.out, cross, o.out)
+        return {"best": info["best"], "steps": info["steps"], "stopped": info["stopped"],
+                "episodes": {k: len(v) for k, v in info["split"].items()}}
+
+    narr = stages.run("narrator", {"data": data_id, "world_model": wm, "backbone": o.backbone,
+                                   "epochs": o.narrator_epochs, "minutes": o.narrator_minutes,
+                                   "batch": o.narrator_batch, "seed": o.seed, "out": str(o.out),
+                                   "verifier": [str(lora), str(cross)]}, narrator)
+    accuracy = stages.run("narration accuracy", {"bundle": Bundle.read_manifest(o.out)["id"], "data": data_id},
+                          lambda: narration_accuracy(o.out, data))
+    manifest = Bundle.read_manifest(o.out)
+    report = {"bundle": str(o.out), "bundle_id": f"{manifest['name']}@{manifest['id']}",
+              "world_model": wm, "narrator": narr, "narration_accuracy": accuracy,
+              "verifier": manifest["verifier"], "sizes_mb": {"data": _size_mb(data), "bundle": _size_mb(o.out)},
+              "stage_seconds": {k: v["seconds"] for k, v in stages.state.items()},
+              "seconds": round(time.time() - t0, 1), "options": asdict(o)}
+    (o.work / "report.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+def summary(report: dict) -> str:
+    wm, narr, acc = report["world_model"], report["narrator"], report["narration_accuracy"]
+    lines = [f"bundle {report['bundle']} ({report['bundle_id']}, {report['sizes_mb']['bundle']} MB; "
+             f"data {report['sizes_mb']['data']} MB)",
+             f"world model: {wm['steps']} steps, validation loss {wm['val_loss']:.4g}",
+             f"narrator: {narr['steps']} steps ({narr['stopped']}), best on validation "
+             + ", ".join(f"{k} {v:.3g}" for k, v in narr["best"].items()) + f"; episodes {narr['episodes']}",
+             f"held-out narration accuracy ({acc['metric']}, {acc['windows']} windows): imagined "
+             f"{acc['imagined']:.3f}" + (f", oracle {acc['oracle']:.3f}" if "oracle" in acc else ""),
+             f"verifier: {report['verifier'].get('kind')}",
+             "stages (s): " + ", ".join(f"{k} {v}" for k, v in report["stage_seconds"].items())]
+    return "\n".join(lines)
