@@ -2,7 +2,8 @@
 
 from .client import Client, ServerError, TransportError
 from .codec import CodecError, decode_msgpack, encode_msgpack, read_request_file, write_request_file
+from .steered import SteeredPolicy
 
 __all__ = ["Client", "ServerError", "TransportError", "CodecError", "encode_msgpack", "decode_msgpack",
-           "read_request_file", "write_request_file"]
+           "read_request_file", "write_request_file", "SteeredPolicy"]
 __version__ = "0.1.0"
