@@ -1,14 +1,13 @@
-"""`forewarn eval narration|choice|latency`: the paper's narration table, verifier accuracy on seen vs
-unseen task descriptions, and CPU/GPU latency of the LM stages.
-
-Narration GT accuracy uses training.narration_categories: a generated narration counts as correct
-when it names the segment's true category."""
+"""`forewarn eval narration|choice|latency|sensitivity`: the paper's narration table
+(training.eval_narration), verifier accuracy on seen vs unseen task descriptions, CPU/GPU latency of
+the LM stages, and the verifier's task sensitivity (training.sensitivity)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import statistics
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,7 +16,7 @@ import torch
 
 from models.options import DEFAULT_K
 from models.verifiers.local import LocalVerifier
-from training.narration_categories import narration_category
+from training.eval_narration import EPISODE_SETS, narration_report, run_narration  # noqa: F401 (narration_report: API)
 
 # ------------------------------------------------------------------------------------- choice / judge
 
@@ -235,7 +234,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     na = sub.add_parser("narration", help="GT accuracy of narrations, imagined vs oracle latents")
     na.add_argument("--bundle", type=Path, nargs="+", required=True, help="one bundle per training seed")
     na.add_argument("--data", type=Path, required=True, help="HDF5 dataset (its held-out episodes are used)")
-    na.add_argument("--episodes", type=int, default=50, help="test episodes (taken from each bundle's split)")
+    na.add_argument("--episodes", choices=EPISODE_SETS, default="test",
+                    help="test: the bundle's held-out test split of its training data; all: every episode of "
+                         "a file the bundle never trained on (e.g. generated with unseen scene variations)")
+    na.add_argument("--max-episodes", type=int, help="at most this many episodes")
     se = sub.add_parser("sensitivity", help="does the verifier's choice flip when the task flips (held-out pairs)")
     src = se.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
@@ -257,69 +259,14 @@ def run(args: argparse.Namespace) -> int:
     from training import sensitivity
 
     runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "sensitivity": sensitivity.run}
-    result = runs[args.what](args)
+    try:
+        result = runs[args.what](args)
+    except ValueError as e:  # bad input (a dataset or bundle that does not fit): a message, not a traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
         if "markdown" in result:
             args.json.with_suffix(".md").write_text(result["markdown"])
     return 0
-
-
-# -------------------------------------------------------------------------------------- narration
-
-
-def narration_report(bundle_path: Path, data: Path, max_episodes: int, batch: int = 16) -> dict:
-    """GT accuracy of one bundle's narrations on its own held-out test episodes, from imagined latents
-    (what the service sees) and from posterior latents of the real frames (Oracle)."""
-    from models.bundle import Bundle
-    from training.data import dataset_info, load_episodes
-    from training.vqa import window_latents, windows
-
-    b = Bundle.load(bundle_path)
-    training = b.manifest.get("training") or {}
-    test_names = set((training.get("split") or {}).get("test") or [])
-    if not test_names:
-        raise ValueError(f"{bundle_path}: bundle.json has no training.split.test episodes")
-    task = (dataset_info(data).get("env_args") or {}).get("task") or training.get("task", "")
-    episodes = [e for e in load_episodes(data, list(b.world_model.cfg.cameras)) if e.name in test_names]
-    if not episodes:
-        raise ValueError(f"{data}: none of the bundle's test episodes are in this file (another dataset?)")
-    ws = windows(episodes[:max_episodes])
-    out = {"bundle": b.bundle_id, "trained_on": "oracle" if training.get("oracle") else "imagined",
-           "task": task, "windows": len(ws)}
-    for kind in ("imagined", "oracle"):
-        latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
-        texts = []
-        for i in range(0, len(ws), batch):
-            texts += b.narrator.narrate(latents[i:i + batch])
-        predicted = [narration_category(task, w.phase, t) for w, t in zip(ws, texts, strict=True)]
-        hits = [p == w.category for p, w in zip(predicted, ws, strict=True)]
-        per_cat: dict[str, list[int]] = {}
-        for w, h in zip(ws, hits, strict=True):
-            per_cat.setdefault(w.category, []).append(h)
-        out[kind] = {"gt_accuracy": sum(hits) / len(hits),
-                     "per_category": {c: round(sum(v) / len(v), 3) for c, v in sorted(per_cat.items())},
-                     "examples": [{"true": w.narration, "predicted": t, "category": w.category, "matched": p}
-                                  for w, t, p in list(zip(ws, texts, predicted, strict=True))[:6]]}
-    return out
-
-
-def run_narration(args) -> dict:
-    reports = [narration_report(p, args.data, args.episodes) for p in args.bundle]
-    table = {}
-    lines = [f"# Narration GT accuracy, {reports[0]['task']} ({reports[0]['windows']} held-out test windows "
-             "per bundle)", "", "| method | mean | std | seeds | per seed |", "|---|---|---|---|---|"]
-    for trained in ("imagined", "oracle"):
-        for kind in ("imagined", "oracle"):
-            accs = [r[kind]["gt_accuracy"] for r in reports if r["trained_on"] == trained]
-            if accs:
-                name = {"imagined": "FOREWARN", "oracle": "FOREWARN-Oracle"}[trained]
-                row = f"{name} (trained on {trained}, evaluated on {kind} latents)"
-                table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs)}
-                lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
-                             + ", ".join(f"{a:.2f}" for a in accs) + " |")
-    markdown = "\n".join(lines) + "\n"
-    print(markdown)
-    return {"table": table, "bundles": reports, "markdown": markdown}
-

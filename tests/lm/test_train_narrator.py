@@ -120,7 +120,8 @@ def test_train_narrator_writes_a_bundle_that_loads_and_narrates(trained_bundle):
     assert len(text) == 2 and all(isinstance(t, str) for t in text)
 
 
-def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path):
+def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path,
+                                                                             capsys):
     from training import evaluate
 
     parser = argparse.ArgumentParser()
@@ -136,7 +137,17 @@ def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(t
     for kind in ("imagined", "oracle"):
         assert 0.0 <= report[kind]["gt_accuracy"] <= 1.0
         assert {e["category"] for e in report[kind]["examples"]} <= set(NARR)
-    assert "FOREWARN (trained on imagined, evaluated on imagined latents)" in result["table"]
+        confusion = report[kind]["confusion"]
+        assert sum(sum(row.values()) for row in confusion.values()) == report["windows"]
+        for c, row in confusion.items():  # per-class accuracy is the confusion matrix's diagonal share
+            assert report[kind]["per_category"][c] == round(row.get(c, 0) / sum(row.values()), 3)
+    assert "FOREWARN (trained on imagined latents, evaluated on imagined latents)" in result["table"]
+    assert "Confusion, FOREWARN on imagined latents" in result["markdown"]
+    # `--episodes all` is for files the bundle never saw: its own training data is refused
+    args = parser.parse_args(["narration", "--bundle", str(trained_bundle), "--data", str(dataset),
+                              "--episodes", "all"])
+    assert evaluate.run(args) == 2
+    assert "this is the bundle's training data" in capsys.readouterr().err
 
 
 def narrator_args(dataset, world_model_dir, tiny_bundle, out, *extra):

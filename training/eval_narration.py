@@ -1,0 +1,122 @@
+"""`forewarn eval narration`: the paper's narration table. A generated narration counts as correct when it
+names the window's true outcome category (training.narration_categories); each bundle is scored on
+its held-out test episodes (or on every episode of a file it never saw, e.g. unseen scenes), from
+imagined latents (what the service sees) and from posterior latents of the real frames, with per-class
+accuracy and a confusion matrix."""
+
+from __future__ import annotations
+
+import statistics
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+from training.narration_categories import narration_category
+
+EPISODE_SETS = ("test", "all")
+LATENT_KINDS = {"imagined": "imagined latents", "oracle": "posterior latents"}
+NO_CATEGORY = "(none)"  # a narration that names no outcome category
+
+
+def _episodes(bundle, data: Path, which: str) -> list:
+    from models.backbone import sha256_file
+    from training.data import load_episodes
+
+    training = bundle.manifest.get("training") or {}
+    episodes = load_episodes(data, list(bundle.world_model.cfg.cameras))
+    if which == "all":
+        if training.get("data_sha256") == sha256_file(data):
+            raise ValueError(f"{data}: this is the bundle's training data; use --episodes test")
+        return episodes
+    test_names = set((training.get("split") or {}).get("test") or [])
+    if not test_names:
+        raise ValueError("bundle.json has no training.split.test episodes")
+    episodes = [e for e in episodes if e.name in test_names]
+    if not episodes:
+        raise ValueError(f"{data}: none of the bundle's test episodes are in this file (another dataset?)")
+    return episodes
+
+
+@torch.no_grad()
+def narration_report(bundle_path: Path, data: Path, max_episodes: int | None = None, episodes: str = "test",
+                     batch: int = 16) -> dict:
+    """GT accuracy of one bundle's narrations, overall, per class and as a confusion matrix."""
+    from models.bundle import Bundle
+    from training.data import dataset_info
+    from training.vqa import window_latents, windows
+
+    b = Bundle.load(bundle_path)
+    training = b.manifest.get("training") or {}
+    task = (dataset_info(data).get("env_args") or {}).get("task") or training.get("task", "")
+    ws = windows(_episodes(b, data, episodes)[:max_episodes])
+    out = {"bundle": b.bundle_id, "trained_on": "oracle" if training.get("oracle") else "imagined",
+           "task": task, "data": str(data), "episodes": episodes, "windows": len(ws)}
+    for kind in LATENT_KINDS:
+        latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
+        texts = [t for i in range(0, len(ws), batch) for t in b.narrator.narrate(latents[i:i + batch])]
+        predicted = [narration_category(task, w.phase, t) or NO_CATEGORY for w, t in zip(ws, texts, strict=True)]
+        confusion: dict[str, Counter] = {}
+        for w, p in zip(ws, predicted, strict=True):
+            confusion.setdefault(w.category, Counter())[p] += 1
+        out[kind] = {"gt_accuracy": sum(p == w.category for p, w in zip(predicted, ws, strict=True)) / len(ws),
+                     "per_category": {c: round(row[c] / row.total(), 3) for c, row in sorted(confusion.items())},
+                     "counts": {c: row.total() for c, row in sorted(confusion.items())},
+                     "confusion": {c: dict(row.most_common()) for c, row in sorted(confusion.items())},
+                     "examples": [{"true": w.narration, "predicted": t, "category": w.category, "matched": p}
+                                  for w, t, p in list(zip(ws, texts, predicted, strict=True))[:6]]}
+    return out
+
+
+def _name(trained_on: str) -> str:
+    return {"imagined": "FOREWARN", "oracle": "FOREWARN-Oracle"}[trained_on]
+
+
+def markdown_tables(reports: list[dict]) -> tuple[dict, str]:
+    """The overall table (mean, std over seeds), per-class accuracy (mean over seeds) and the confusion
+    matrix of each narrator kind on imagined latents (summed over seeds)."""
+    r0 = reports[0]
+    where = "held-out test windows" if r0["episodes"] == "test" else f"windows of {Path(r0['data']).name}"
+    table: dict = {}
+    lines = [f"# Narration GT accuracy, {r0['task']} ({r0['windows']} {where} per bundle)", "",
+             "| method | mean | std | seeds | per seed |", "|---|---|---|---|---|"]
+    classes = sorted({c for r in reports for k in LATENT_KINDS for c in r[k]["counts"]})
+    class_lines = ["", "Per class (mean over seeds; windows per class in brackets):", "",
+                   "| method | " + " | ".join(f"{c} ({r0['imagined']['counts'].get(c, 0)})" for c in classes) + " |",
+                   "|---|" + "---|" * len(classes)]
+    for trained in ("imagined", "oracle"):
+        group = [r for r in reports if r["trained_on"] == trained]
+        for kind, words in LATENT_KINDS.items():
+            if not group:
+                continue
+            accs = [r[kind]["gt_accuracy"] for r in group]
+            row = f"{_name(trained)} (trained on {LATENT_KINDS[trained]}, evaluated on {words})"
+            per_class = {c: statistics.mean(r[kind]["per_category"][c] for r in group) for c in classes
+                         if all(c in r[kind]["per_category"] for r in group)}
+            table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs),
+                          "per_category": per_class}
+            lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
+                         + ", ".join(f"{a:.2f}" for a in accs) + " |")
+            class_lines.append(f"| {row} | " + " | ".join(f"{per_class[c]:.2f}" if c in per_class else "-"
+                                                         for c in classes) + " |")
+    for trained in ("imagined", "oracle"):
+        group = [r for r in reports if r["trained_on"] == trained]
+        if not group:
+            continue
+        total: dict[str, Counter] = {}
+        for r in group:
+            for c, row in r["imagined"]["confusion"].items():
+                total.setdefault(c, Counter()).update(row)
+        predicted = sorted({p for row in total.values() for p in row} | set(total))
+        class_lines += ["", f"Confusion, {_name(trained)} on imagined latents (rows: true, columns: narrated; "
+                        f"{len(group)} seed(s) summed):", "",
+                        "| true \\ narrated | " + " | ".join(predicted) + " |", "|---|" + "---|" * len(predicted)]
+        class_lines += [f"| {c} | " + " | ".join(str(total[c][p]) for p in predicted) + " |" for c in sorted(total)]
+    return table, "\n".join(lines + class_lines) + "\n"
+
+
+def run_narration(args) -> dict:
+    reports = [narration_report(p, args.data, args.max_episodes, args.episodes) for p in args.bundle]
+    table, markdown = markdown_tables(reports)
+    print(markdown)
+    return {"table": table, "bundles": reports, "markdown": markdown}
