@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default bundles from nothing, with the project's own commands and fixed seeds:
-# sim dataset -> world model (small preset) -> verifier -> narrator + bundle -> evaluation tables.
+# verifiers -> sim dataset -> `forewarn bundle build` (world model, small preset; narrator; the verifiers) ->
+# evaluation tables.
 # On the 2-core CPU this takes about an hour per task; pass TASKS="cup" to build one. Run nothing else
 # meanwhile: two torch processes on two cores slow each other down several times.
 set -euo pipefail
@@ -25,12 +26,10 @@ training_spec() { case "$1" in cup) echo cup_serve ;; fork) echo fork_sanitation
 for task in $TASKS; do
   [ -f "data/$task.hdf5" ] || fw sim generate --task "$task" --episodes 350 --seed "$SEED" --out "data/$task.hdf5"
   steps=700; [ "$task" = fork ] && steps=500
-  [ -f "runs/$task/world_model/world_model.safetensors" ] ||
-    fw train-world-model --data "data/$task.hdf5" --preset small --steps "$steps" --threads 1 --seed "$SEED" \
-      --out "runs/$task/world_model"
-  fw train-narrator --data "data/$task.hdf5" --world-model "runs/$task/world_model" --seed "$SEED" \
-    --verifier runs/verifier/verifier_adapter --minutes 12 --threads 2 --val-every 16 --out "bundles/$task"
-  fw bundle set-verifier --bundle "bundles/$task" --verifier runs/cross_encoder/verifier
+  # world model -> narrator (the LoRA verifier's prompts) -> the cross-encoder; a rerun skips what is done
+  fw bundle build --data "data/$task.hdf5" --out "bundles/$task" --work "runs/$task" --preset small \
+    --wm-steps "$steps" --narrator-minutes 12 --val-every 16 --threads 2 --seed "$SEED" \
+    --verifier-from runs/verifier/verifier_adapter runs/cross_encoder/verifier
   fw eval sensitivity --bundle "bundles/$task" --data "data/$task.hdf5" --json "bench/results/sensitivity_$task.json"
   fw sim train-classifier --data "data/$task.hdf5" --world-model "runs/$task/world_model" \
     --spec "$(training_spec "$task")" --out "runs/$task/classifier" --epochs 40
