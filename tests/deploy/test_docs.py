@@ -1,14 +1,18 @@
 """docs/deployment.md stays true to the code: its YAML and Python parse, every FOREWARN_* variable it
-names is a real setting, the Kubernetes probes call real routes, and the TLS compose override matches the
-ports of docker/zenoh/router-tls.json5."""
+names is a real setting, the Kubernetes section names files and overlays that exist, its bundle volume
+patch renders into a valid Deployment, its capacity table is bench/results' numbers, and the TLS compose
+override matches the ports of docker/zenoh/router-tls.json5."""
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
 import yaml
+
+from tests.deploy.test_k8s import K8S, find, kustomize, merge, replica, replica_environment, validate
 
 REPO = Path(__file__).resolve().parents[2]
 DOC = (REPO / "docs" / "deployment.md").read_text()
@@ -17,11 +21,6 @@ DOCKER = REPO / "docker"
 
 def blocks(lang: str) -> list[str]:
     return re.findall(rf"```{lang}\n(.*?)```", DOC, flags=re.S)
-
-
-def manifests() -> dict[str, dict]:
-    docs = [d for block in blocks("yaml") for d in yaml.safe_load_all(block) if d and "kind" in d]
-    return {d["kind"]: d for d in docs}
 
 
 def test_code_blocks_parse():
@@ -40,28 +39,48 @@ def test_every_forewarn_variable_named_is_a_setting_or_a_deployment_variable():
     script_vars = set(re.findall(r'environ\.get\("(\w+)"', (DOCKER / "healthcheck.py").read_text()))
     named = set(re.findall(r"\bFOREWARN_[A-Z0-9_]+", DOC))
     assert named - settings - compose_vars - script_vars == set()
-    for env in manifests()["Deployment"]["spec"]["template"]["spec"]["containers"][0]["env"]:
-        assert env["name"] in settings, env["name"]
 
 
-def test_kubernetes_manifest_probes_ports_and_user_match_the_service_and_image():
-    from service.app import create_app
-    from service.settings import Settings
+def kubernetes_section() -> str:
+    return DOC.split("## 4. Kubernetes", 1)[1].split("\n## ", 1)[0]
 
-    routes = {r.path for r in create_app(Settings(zenoh=False)).routes}
-    pod = manifests()["Deployment"]["spec"]["template"]["spec"]
-    (container,) = pod["containers"]
-    ports = {p["name"]: p["containerPort"] for p in container["ports"]}
-    assert ports["http"] == Settings.model_fields["port"].default
-    for probe, path in (("startupProbe", "/readyz"), ("readinessProbe", "/readyz"), ("livenessProbe", "/healthz")):
-        assert container[probe]["httpGet"] == {"path": path, "port": "http"} and path in routes
-    annotations = manifests()["Deployment"]["spec"]["template"]["metadata"]["annotations"]
-    assert annotations["prometheus.io/path"] in routes and int(annotations["prometheus.io/port"]) == ports["http"]
-    assert pod["terminationGracePeriodSeconds"] > Settings.model_fields["drain_timeout_s"].default
-    uid = re.search(r"useradd --uid (\d+)", (DOCKER / "Dockerfile").read_text()).group(1)
-    assert pod["securityContext"]["runAsUser"] == int(uid)
+
+def test_kubernetes_section_names_files_and_overlays_that_exist():
+    section = kubernetes_section()
+    files = set(re.findall(r"`((?:base|overlays|prometheus-adapter)/[\w./-]+)`", section))
+    assert len(files) >= 10
+    for name in files:
+        assert (K8S / name).exists(), f"docs/deployment.md names deploy/k8s/{name}, which is missing"
+    assert re.search(r"kubectl -n \w+ apply -k deploy/k8s/overlays/", section)
+    overlays = set(re.findall(r"deploy/k8s/overlays/\w+", section))
+    assert overlays == {"deploy/k8s/overlays/cpu", "deploy/k8s/overlays/gpu"}
+    assert all((REPO / o / "kustomization.yaml").is_file() for o in overlays)
+
+
+def test_kubernetes_bundle_volume_patch_serves_the_bundle_from_the_volume():
+    (patch,) = [yaml.safe_load(b) for b in blocks("yaml") if "persistentVolumeClaim" in b]
+    docs = kustomize(K8S / "overlays/cpu")
+    deployment = merge(find(docs, "Deployment", "forewarn"), patch)
+    validate(deployment)
+    docs = [deployment if d["kind"] == "Deployment" and d["metadata"]["name"] == "forewarn" else d for d in docs]
+    env, _ = replica_environment(docs)
+    _, container = replica(docs)
     (mount,) = container["volumeMounts"]
-    assert mount["mountPath"] == "/bundles"
+    assert Path(env["FOREWARN_BUNDLE"]).is_relative_to(mount["mountPath"]) and mount["readOnly"]
+
+
+def test_kubernetes_capacity_table_is_the_measured_throughput():
+    """Each row: bench/service_latency.py's throughput run, and robots = decisions/s x T where p95 <= T."""
+    measured = json.loads((REPO / "bench/results/service-cup-narrator.json").read_text())
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in kubernetes_section().splitlines() if re.match(r"\| \d+ \|", line)}
+    assert set(rows) == {str(t["concurrency"]) for t in measured["throughput"]}
+    for t in measured["throughput"]:
+        rate, p50, p95 = t["throughput_per_s"], t["latency_ms"]["median"] / 1000, t["latency_ms"]["p95"] / 1000
+        robots = " / ".join(str(math.floor(rate * period)) if p95 <= period else "-" for period in (1, 2, 5))
+        assert rows[str(t["concurrency"])] == [f"{rate:.2f}", f"{p50:.2f} / {p95:.2f}", f"{t['mean_batch_size']:.1f}",
+                                               robots]
+    assert f"in {measured['cold_start_s']:.1f} s" in kubernetes_section()
 
 
 def test_tls_compose_override_matches_the_secure_router_config():
