@@ -321,7 +321,7 @@ def check_replica_pod(docs: list[dict], monkeypatch) -> None:
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
     assert ports == {"http": s.port}
     for probe, path in (("startupProbe", "/readyz"), ("readinessProbe", "/readyz"), ("livenessProbe", "/healthz")):
-        assert c[probe]["httpGet"] == {"path": path, "port": "http"} and path in routes(), probe
+        assert c[probe]["httpGet"] == {"path": path, "port": "http"} and path in routes(), f"{probe}: {c[probe]}"
     start_period = int(re.search(r"--start-period=(\d+)s", next(a for op, a in steps if op == "HEALTHCHECK"))[1])
     assert c["startupProbe"]["periodSeconds"] * c["startupProbe"]["failureThreshold"] >= start_period
     # queued requests may run to the longest deadline after SIGTERM, and the pod outlives the drain
