@@ -7,7 +7,8 @@ Both layouts of `meta/info.json`'s codebase_version are read:
   v3.0  several episodes per parquet and per mp4 (data_path / video_path with {chunk_index}/{file_index});
         meta/episodes/*/*.parquet gives each episode's files and its time range in each video
 Cameras are features of dtype "video" (decoded with PyAV) or "image" (encoded images in the parquet);
-every frame is centre-cropped to a square and resized to the world model's image size."""
+every frame is centre-cropped to a square and area-resized to the world model's image size by the
+function a robot's client applies to its camera frames (forewarn_client.steered.square)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from forewarn_client.steered import square
 from tqdm import tqdm
 
 from training.data import IMAGE_SUFFIX, DataFileError
@@ -141,7 +143,7 @@ class LeRobotDataset:
         images = {}
         for name, key in cameras.items():
             if self.features[key]["dtype"] == "image":
-                images[name] = np.stack([_square(_image(cell, self.root, where, key), image_size)
+                images[name] = np.stack([square(_image(cell, self.root, where, key), image_size)
                                          for cell in table.column(key).to_pylist()])
             else:
                 offset = float(ep.meta.get(f"videos/{key}/from_timestamp", 0.0)) if self.version == "v3" else 0.0
@@ -155,17 +157,6 @@ def _vectors(table, key: str, where: str) -> np.ndarray:
     column = table.column(key).combine_chunks()
     values = column.flatten() if hasattr(column, "flatten") else column  # list columns; a scalar column
     return np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(table.num_rows, -1)
-
-
-def _square(rgb: np.ndarray, size: int) -> np.ndarray:
-    """Centre-crop to a square, then resize (antialiased) to size x size."""
-    from PIL import Image
-
-    h, w = rgb.shape[:2]
-    s = min(h, w)
-    top, left = (h - s) // 2, (w - s) // 2
-    img = Image.fromarray(np.ascontiguousarray(rgb[top:top + s, left:left + s]))
-    return np.asarray(img.resize((size, size), Image.Resampling.BILINEAR), dtype=np.uint8)
 
 
 def _image(cell, root: Path, where: str, key: str) -> np.ndarray:
@@ -197,7 +188,7 @@ def decode_video(path: Path, times: np.ndarray, fps: float, size: int) -> np.nda
             if frame.time > want + tol:
                 raise DataFileError(f"{path}: no frame within {tol:.3f} s of t={want:.3f} s")
             if frame.time >= want - tol:
-                frames.append(_square(frame.to_ndarray(format="rgb24"), size))
+                frames.append(square(frame.to_ndarray(format="rgb24"), size))
                 if len(frames) == len(times):
                     break
     if len(frames) < len(times):

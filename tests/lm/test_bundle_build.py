@@ -96,3 +96,15 @@ def test_an_unlabelled_dataset_or_a_bad_label_stops_before_training(dataset, tin
     assert forewarn(build_args(root, bad, tmp_path / "b", tmp_path / "w", tiny_bundle)) == 2
     assert "episode 'demo_9' is not in the dataset" in capsys.readouterr().err
     assert not (tmp_path / "w" / "world_model").exists()
+
+
+def test_a_narrated_hdf5_builds_without_labels_and_is_scored_by_outcome_category(tiny_bundle, tmp_path):
+    """The simulator's datasets carry their narrations: the same command builds their bundles."""
+    from tests.lm.test_train_narrator import write_dataset
+
+    data = write_dataset(tmp_path / "cup.hdf5", episodes=8)
+    assert forewarn(build_args(data, None, tmp_path / "cup", tmp_path / "work", tiny_bundle)) == 0
+    report = json.loads((tmp_path / "work" / "report.json").read_text())
+    assert report["narration_accuracy"]["metric"] == "category" and 0 <= report["narration_accuracy"]["oracle"] <= 1
+    assert "import" not in report["stage_seconds"] and "labels" not in report["stage_seconds"]
+    assert Bundle.read_manifest(tmp_path / "cup")["verifier"]["kind"] == "base"  # no verifier given: zero-shot

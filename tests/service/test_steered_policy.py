@@ -77,3 +77,25 @@ def test_a_policy_that_returns_one_plan_is_refused(server, make, rng):
         steered = SteeredPolicy(lambda obs: np.zeros((64, 8)), TASK, client)
         with pytest.raises(ValueError, match=r"expected plans \[N, T, A\], got shape \[64, 8\]"):
             steered(make.observation(rng))
+
+
+def test_square_crops_the_centre_and_averages_the_pixels_each_output_pixel_covers():
+    from forewarn_client.steered import square
+
+    img = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3) * 2
+    centre = img[:, 1:5].astype(float)
+    expected = centre.reshape(2, 2, 2, 2, 3).mean((1, 3))  # 2x2 blocks of the 4x4 centre
+    np.testing.assert_array_equal(square(img, 2), np.rint(expected).astype(np.uint8))
+    assert square(img, 8).shape == (8, 8, 3) and square(img, 8).dtype == np.uint8
+
+
+def test_camera_frames_of_another_size_are_squared_before_they_are_sent(server, policy, make, rng):
+    obs = make.observation(rng)
+    big = {**obs, "images": {c: rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for c in obs["images"]}}
+    with Client(server.url, retries=0) as client:
+        refused = SteeredPolicy(policy, TASK, client)
+        refused(big)
+        steered = SteeredPolicy(policy, TASK, client, image_size=64)
+        steered(big)
+    assert refused.last.source == "fallback" and "422" in refused.last.reason  # the service names the shape
+    assert steered.last.source == "service"

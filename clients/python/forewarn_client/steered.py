@@ -7,7 +7,8 @@
 them to /steer (HTTP or zenoh, whatever the Client speaks) and returns the plan the service chose. When
 the service cannot be reached, answers an error or abstains (no candidate fits the task), the robot
 still gets a plan: the policy's own choice (`fallback`, by default its first sample), and the reason is
-logged and kept in `last`."""
+logged and kept in `last`. Camera frames of another size are squared with `square` (image_size=...),
+as `forewarn bundle build` squared the dataset's."""
 
 from __future__ import annotations
 
@@ -20,6 +21,21 @@ import numpy as np
 from .client import Client, ServerError, TransportError
 
 log = logging.getLogger("forewarn_client.steered")
+
+
+def square(rgb: np.ndarray, size: int) -> np.ndarray:
+    """A camera frame [H, W, 3] as the model sees it: centre-cropped to a square and area-resized to
+    [size, size, 3] uint8. `forewarn bundle build` prepares a dataset's frames with this same function."""
+    h, w = rgb.shape[:2]
+    s = min(h, w)
+    top, left = (h - s) // 2, (w - s) // 2
+    # output pixel i averages the input pixels it covers, [i * s / size, (i + 1) * s / size)
+    edges = np.arange(size + 1) * s / size
+    pixels = np.arange(s)[None, :]
+    weights = np.clip(np.minimum(edges[1:, None], pixels + 1) - np.maximum(edges[:-1, None], pixels), 0, None)
+    weights /= weights.sum(1, keepdims=True)
+    crop = np.asarray(rgb[top:top + s, left:left + s], dtype=np.float32)
+    return np.clip(np.rint(np.einsum("ij,jkc,lk->ilc", weights, crop, weights)), 0, 255).astype(np.uint8)
 
 
 def first_plan(plans: np.ndarray, observation: dict) -> np.ndarray:
@@ -36,11 +52,14 @@ class Decision:
 
 
 class SteeredPolicy:
+    """`image_size`: square the observation's camera frames (`square`) before sending them, for cameras
+    that are not already at the bundle's image size (GET /info: observation.image_size)."""
+
     def __init__(self, policy: Callable[[dict], np.ndarray], task: str, client: Client, *, k: int | None = None,
-                 deadline_ms: float | None = None,
+                 deadline_ms: float | None = None, image_size: int | None = None,
                  fallback: Callable[[np.ndarray, dict], np.ndarray] = first_plan):
         self.policy, self.task, self.client = policy, task, client
-        self.k, self.deadline_ms, self.fallback = k, deadline_ms, fallback
+        self.k, self.deadline_ms, self.image_size, self.fallback = k, deadline_ms, image_size, fallback
         self.last: Decision | None = None
         self.counts = {"service": 0, "fallback": 0}
 
@@ -48,8 +67,12 @@ class SteeredPolicy:
         plans = np.asarray(self.policy(observation), dtype=np.float32)
         if plans.ndim != 3:
             raise ValueError(f"policy: expected plans [N, T, A], got shape {list(plans.shape)}")
+        sent = observation
+        if self.image_size:
+            sent = {**observation, "images": {c: square(np.asarray(img), self.image_size)
+                                              for c, img in observation["images"].items()}}
         try:
-            reply = self.client.steer(self.task, observation, plans, k=self.k, deadline_ms=self.deadline_ms)
+            reply = self.client.steer(self.task, sent, plans, k=self.k, deadline_ms=self.deadline_ms)
         except (TransportError, ServerError) as e:
             return self._fall_back(plans, observation, f"service unavailable: {e}")
         if reply.get("abstain"):
