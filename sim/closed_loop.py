@@ -53,11 +53,15 @@ class OracleChooser(Chooser):
 class BundleChooser(Chooser):
     """FOREWARN in this process: models.steering.steer over a loaded bundle."""
 
-    def __init__(self, directory: str, k: int = DEFAULT_K):
+    def __init__(self, bundle, k: int = DEFAULT_K):
+        self.name, self.k, self.bundle = f"bundle:{bundle.bundle_id}", k, bundle
+
+    @classmethod
+    def load(cls, directory: str, k: int = DEFAULT_K) -> BundleChooser:
+        """The bundle as `forewarn serve` loads it (LM dtype, merged narrator)."""
         from models.bundle import Bundle
 
-        self.name, self.k = f"bundle:{directory}", k
-        self.bundle = Bundle.load(directory)
+        return cls(Bundle.load_for_serving(directory), k)
 
     def choose(self, env, phase, plans, spec, rng) -> Choice:
         from models.steering import steer
@@ -115,7 +119,7 @@ def make_chooser(steer: str, k: int = DEFAULT_K) -> Chooser:
 
         return ClassifierChooser(steer.partition(":")[2], k=k)
     if steer.startswith("bundle:"):
-        return BundleChooser(steer.partition(":")[2], k=k)
+        return BundleChooser.load(steer.partition(":")[2], k=k)
     return ServiceChooser(steer, k=k)
 
 

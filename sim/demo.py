@@ -1,6 +1,7 @@
 """`make demo`: the simulated robot as a client of a running steering service. A few closed-loop
-trials; each decision is printed with its candidates' narrations, scores and latency, and a picture
-compares the world model's imagined (decoded) rollout of the chosen plan with what really happened.
+trials; each decision is printed with its candidates' narrations, scores and latency, and a labelled
+picture compares the world model's imagined (decoded) rollout of the chosen plan with what really
+happened, each candidate's narration and score beside it, the chosen one marked.
 
     python -m sim.demo --server http://127.0.0.1:8000 --bundle bundles/cup --trials 3
 """
@@ -33,14 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     from sim.env import TabletopEnv
     from sim.episode import episode_seeds
     from sim.policy import BasePolicy
-    from sim.render import save_png, strip
+    from sim.render import decisions_figure
     from sim.spec import load_spec, shipped_specs
 
     spec = load_spec(args.spec) if args.spec else next(s for s in shipped_specs(args.task) if s.split == "training")
     wm = WorldModel.load(args.bundle)
     env, client = TabletopEnv(args.task), Client(args.server, timeout_s=args.timeout)
     policy = BasePolicy(env.task)
-    rows, successes = [], 0
+    decisions, successes = [], 0
     print(f"task: {spec.description!r} ({spec.name}, {spec.split}); server {args.server}")
     try:
         for trial in range(args.trials):
@@ -66,17 +67,20 @@ def main(argv: list[str] | None = None) -> int:
                     imagined = wm.decode(wm.imagine_plans(images, torch.from_numpy(obs["proprio"])[None],
                                                           torch.from_numpy(plan)[None]))
                 print(f"  outcome: {seg.category}")
-                rows.append({f"real {c}": seg.images[c] for c in seg.images}
-                            | {f"imagined {c}": imagined[c][0].numpy() for c in imagined})
+                decisions.append({
+                    "title": f"trial {trial}, {phase}: chose [{reply['chosen']}] of {len(reply['candidates'])}; "
+                             f"what happened: {seg.category}",
+                    "rows": {f"real {c}": seg.images[c] for c in seg.images}
+                    | {f"imagined {c}": imagined[c][0].numpy() for c in imagined},
+                    "candidates": [{"narration": c["narration"], "score": c["score"], "chosen": i == reply["chosen"]}
+                                   for i, c in enumerate(reply["candidates"])]})
             ok = spec.succeeded(seg.outcome)
             successes += ok
             print(f"trial {trial}: {'success' if ok else 'failure'} under {spec.name}")
     finally:
         client.close()
-    picture = np.concatenate([strip(r) for r in rows], axis=0)
-    save_png(picture, args.out)
-    print(f"\n{successes}/{args.trials} successes; wrote {args.out} (per decision: real front, real wrist, "
-          f"imagined front, imagined wrist)")
+    decisions_figure(decisions, args.out)
+    print(f"\n{successes}/{args.trials} successes under {spec.name}; wrote {args.out}")
     return 0
 
 
