@@ -109,7 +109,7 @@ class ZenohBridge:
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="forewarn-zenoh-reply")
         self._robots: dict[str, _Robot] = {}
         self._robots_lock = threading.Lock()
-        self.ownership = Ownership(self.server_id, settings.takeover_margin_s, self._take_over, self._announce_later)
+        self.ownership = Ownership(self.server_id, settings.takeover_margin_s, self._take_over, self._rejoin)
         self._token = None
         self._token_lock = threading.Lock()
         self._stop = threading.Event()
@@ -185,16 +185,29 @@ class ZenohBridge:
 
     # ------------------------------------------------------------ the liveliness token
     def _announce(self) -> None:
-        """(Re-)declare our token: a new PUT, which clears any suspicion of us (service.ownership)."""
+        """Declare our token: a PUT, which clears any suspicion of us (service.ownership)."""
         with self._token_lock:
-            if self._token is not None:
-                self._token.undeclare()
             self._token = self.session.liveliness().declare_token(f"{self.prefix}/servers/{self.server_id}")
         self.ownership.announced()
 
-    def _announce_later(self) -> None:
+    def _withdraw(self) -> None:
+        with self._token_lock:
+            token, self._token = self._token, None
+        if token is not None:
+            token.undeclare()
+
+    def _rejoin(self) -> None:
+        """We may be stale (frozen, or answered for): leave the fleet at once, so that nobody counts on
+        us; hear out the backlog of what arrived meanwhile for one margin; then announce again. Not
+        from inside a zenoh callback, which must not undeclare."""
+
+        def run() -> None:
+            self._withdraw()
+            if not self._stop.wait(self.settings.takeover_margin_s):
+                self._announce()
+
         if not self._stop.is_set():
-            self._pool.submit(self._announce)  # never undeclare from inside a zenoh callback
+            self._spawn(run, "forewarn-zenoh-rejoin")
 
     def status(self) -> dict:
         doc = {"state": self.state, "prefix": self.prefix, "server_id": self.server_id,

@@ -120,3 +120,59 @@ def test_robots_steer_over_mutual_tls_and_others_are_kept_out(secure_router, sta
     # no client certificate: mutual TLS refuses the connection
     with pytest.raises(Exception, match="(?i)unable to connect"):
         tls_session(certs, tls_endpoint, None)
+
+
+# ---------------------------------------------------------------- TLS on the service's own session
+
+SERVICE_TLS = ROUTER_TLS.with_name("service-tls.json5")
+
+
+def robot_config(certs: Path, folder: Path, name: str | None) -> Path:
+    """A robot's zenoh configuration file for Client.zenoh(config=...): TLS with the test CA, and the
+    certificate of `name` for mutual TLS (None: none)."""
+    tls = {"root_ca_certificate": str(certs / "ca.pem")}
+    if name is not None:
+        tls.update(enable_mtls=True, connect_certificate=str(certs / f"{name}.pem"),
+                   connect_private_key=str(certs / f"{name}-key.pem"))
+    path = folder / f"robot-{name}.json5"
+    path.write_text(json.dumps({"mode": "client", "scouting": {"multicast": {"enabled": False}},
+                                "transport": {"link": {"tls": tls}}}))
+    return path
+
+
+def test_the_service_session_serves_tls_only_from_forewarn_zenoh_config(tmp_path, pick_port, start_service,
+                                                                       monkeypatch):
+    """FOREWARN_ZENOH_CONFIG = docker/zenoh/service-tls.json5 (its certificate paths pointed at throw-away
+    certificates): no router; a robot with a certificate the CA signed and the file names reaches P/any/info
+    over mutual TLS; plain TCP, TLS without a client certificate, and a certificate the access rules do not
+    name get nothing."""
+    import zenoh
+    from forewarn_client import Client
+    from forewarn_client.client import TransportError, zenoh_config
+
+    certs = make_certificates(tmp_path, ["service", "robot-01", "intruder"])
+    config = tmp_path / "service-tls.json5"
+    config.write_text(SERVICE_TLS.read_text().replace("/etc/zenoh/tls/", f"{certs}/"))
+    monkeypatch.setenv("FOREWARN_ZENOH_CONFIG", str(config))
+    port = pick_port()
+    endpoint = f"tls/localhost:{port}"
+    service = start_service(zenoh_listen=[f"tls/127.0.0.1:{port}"], server_id="tls-only")
+    try:
+        status = service.client.get("/readyz").json()["zenoh"]
+        assert status["state"] == "open" and status["mode"] == "peer"  # the file's mode
+        with Client.zenoh([endpoint], config=robot_config(certs, tmp_path, "robot-01"), server_id="any",
+                          timeout_s=10, retries=0) as robot:
+            assert robot.info()["server_id"] == "tls-only"
+            body = service.steer_body("pick up the cup by the handle", n=4, k=2)
+            assert len(robot.steer(**body)["candidates"]) == 2
+
+        plain = zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)
+        with pytest.raises(zenoh.ZError, match="(?i)unable to connect"):
+            zenoh.open(plain).close()
+        with pytest.raises(zenoh.ZError, match="(?i)unable to connect"):  # mutual TLS: a certificate is a must
+            zenoh.open(zenoh_config(robot_config(certs, tmp_path, None), connect=[endpoint])).close()
+        with Client.zenoh([endpoint], config=robot_config(certs, tmp_path, "intruder"), server_id="any",
+                          timeout_s=2, retries=0) as intruder, pytest.raises(TransportError):
+            intruder.info()  # connected, but the access rules let none of its queries through
+    finally:
+        service.close()

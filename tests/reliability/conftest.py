@@ -3,7 +3,8 @@ replica can be killed, restarted on its ports and have its memory read), over on
 
 Servers: `server` (API key, zenoh on a loopback port, a small queue and 2 s read timeout) for the
 fuzzing, corpus, load and security tests; `fleet` (two zenoh replicas, and one server whose zenoh
-router is unreachable) for the fault tests. All that a session needs start together (`launched`)."""
+router is unreachable) for the fault tests; `pair` (two zenoh replicas connected to each other) for
+the stall tests. All that a session needs start together (`launched`)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.harness import ServerProcess, free_port
+from bench.harness import ServerProcess, free_port, wait_ready
 from bench.load import request_bodies
 
 REPO = Path(__file__).resolve().parents[2]
@@ -55,7 +56,8 @@ def logs(tmp_path_factory) -> Path:
 def launched(request, bundle_dir, logs):
     """Every server process that this session's tests use, started at once so that their start-ups
     (imports, bundle load, warm-up) overlap: "rel-main" for `server`; for `fleet`, replicas "rel-a"
-    and "rel-b" on zenoh and "rel-lonely" in zenoh client mode towards a router that nobody runs."""
+    and "rel-b" on zenoh and "rel-lonely" in zenoh client mode towards a router that nobody runs; for
+    `pair`, "rel-p1" and "rel-p2", which connects to rel-p1."""
     wanted = {name for item in request.session.items for name in item.fixturenames}
     base = {k: SERVER_SETTINGS[k] for k in ("default_k", "narration_tokens", "max_plans")}
     servers = {}
@@ -68,6 +70,10 @@ def launched(request, bundle_dir, logs):
         servers["lonely"] = ServerProcess(bundle_dir, server_id="rel-lonely", zenoh=True, zenoh_mode="client",
                                           zenoh_connect=(f"tcp/127.0.0.1:{free_port()}",), settings=base,
                                           log_dir=logs)
+    if "pair" in wanted:
+        servers["p1"] = ServerProcess(bundle_dir, server_id="rel-p1", zenoh=True, settings=base, log_dir=logs)
+        servers["p2"] = ServerProcess(bundle_dir, server_id="rel-p2", zenoh=True,
+                                      zenoh_connect=(servers["p1"].zenoh_endpoint,), settings=base, log_dir=logs)
     try:
         for srv in servers.values():
             srv.start()
@@ -84,7 +90,14 @@ def server(launched):
 
 @pytest.fixture(scope="session")
 def fleet(launched) -> dict[str, ServerProcess]:
-    return {name: launched[name].wait_ready() for name in ("a", "b", "lonely")}
+    lonely = launched["lonely"]  # never ready: its zenoh router is missing; /info answers once the model is
+    wait_ready(lonely.url, 180, lonely.exited, probe="/info")
+    return {"lonely": lonely, **{name: launched[name].wait_ready() for name in ("a", "b")}}
+
+
+@pytest.fixture(scope="session")
+def pair(launched) -> dict[str, ServerProcess]:
+    return {name: launched[name].wait_ready() for name in ("p1", "p2")}
 
 
 @pytest.fixture(scope="session")

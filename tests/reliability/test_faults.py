@@ -1,7 +1,7 @@
 """Faults: a replica killed under load (zenoh clients fail over, every request answered within its retry
 budget); a server restarted while clients stream (zenoh pub/sub and HTTP pick up again); stalled HTTP
 clients cut off by the read timeout without holding up others; no zenoh router reachable (HTTP keeps
-serving, /readyz says why zenoh is down)."""
+serving, /readyz is 503 and says that zenoh is down and why)."""
 
 from __future__ import annotations
 
@@ -208,7 +208,7 @@ def test_stalled_clients_do_not_hold_up_others(server, bodies):
 def test_no_zenoh_router_reachable_http_serves_and_readyz_says_so(fleet, steer):
     lonely = fleet["lonely"]
     r = httpx.get(f"{lonely.url}/readyz", timeout=10)
-    assert r.status_code == 200, r.text
+    assert r.status_code == 503 and r.json()["not_ready"] == ["zenoh"], r.text  # robots on zenoh find nobody
     zenoh_state = r.json()["zenoh"]
     assert zenoh_state["state"] == "failed" and zenoh_state["mode"] == "client"
     assert "connect" in zenoh_state["error"].lower(), zenoh_state

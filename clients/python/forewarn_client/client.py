@@ -129,8 +129,8 @@ class _ZenohTarget:
 
         key = f"{self.prefix}/{self.scope}/{endpoint}"
         kwargs: dict[str, Any] = {"timeout": timeout_s, "attachment": self.attachment}
-        if retry and self.scope == "any":
-            kwargs["target"] = zenoh.QueryTarget.ALL_COMPLETE
+        if retry and self.scope == "any":  # every replica; no consolidation, which would wait for them all
+            kwargs.update(target=zenoh.QueryTarget.ALL_COMPLETE, consolidation=zenoh.ConsolidationMode.NONE)
         if body is not None:
             kwargs.update(payload=codec.encode_msgpack(body), encoding=zenoh.Encoding(codec.MSGPACK))
         try:
@@ -139,7 +139,10 @@ class _ZenohTarget:
                 if reply.ok is not None:
                     sample = reply.ok
                     return codec.decode(sample.payload.to_bytes(), str(sample.encoding))
-                problem = _problem_from_bytes(reply.err.payload.to_bytes())
+                data = reply.err.payload.to_bytes()
+                if not str(reply.err.encoding).startswith(codec.PROBLEM_JSON):  # zenoh's own, e.g. "Timeout"
+                    raise TransportError(f"{key}: {data[:200].decode('utf-8', 'replace')} after {timeout_s:g} s")
+                problem = _problem_from_bytes(data)
                 status = int(problem.get("status", 500))
                 raise ServerError(status, problem, 1.0 if status in RETRYABLE else None, self.name)
         except zenoh.ZError as e:
