@@ -34,8 +34,11 @@ def square(rgb: np.ndarray, size: int) -> np.ndarray:
     pixels = np.arange(s)[None, :]
     weights = np.clip(np.minimum(edges[1:, None], pixels + 1) - np.maximum(edges[:-1, None], pixels), 0, None)
     weights /= weights.sum(1, keepdims=True)
+    weights = weights.astype(np.float32)
     crop = np.asarray(rgb[top:top + s, left:left + s], dtype=np.float32)
-    return np.clip(np.rint(np.einsum("ij,jkc,lk->ilc", weights, crop, weights)), 0, 255).astype(np.uint8)
+    rows = (weights @ crop.reshape(s, -1)).reshape(size, s, 3)  # two matrix products, not one 5-index sum
+    out = (rows.transpose(0, 2, 1) @ weights.T).transpose(0, 2, 1)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def first_plan(plans: np.ndarray, observation: dict) -> np.ndarray:
