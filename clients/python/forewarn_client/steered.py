@@ -56,7 +56,7 @@ class Decision:
 
 class SteeredPolicy:
     """`image_size`: square the observation's camera frames (`square`) before sending them, for cameras
-    that are not already at the bundle's image size (GET /info: observation.image_size)."""
+    that are not already at the bundle's image size (GET /info: observation.image_shape)."""
 
     def __init__(self, policy: Callable[[dict], np.ndarray], task: str, client: Client, *, k: int | None = None,
                  deadline_ms: float | None = None, image_size: int | None = None,
