@@ -181,7 +181,7 @@ def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int = 50) -> 
         narration_category(task, segments[0].get("phase", ""), "")
     except ValueError:
         return _label_accuracy(bundle_dir, data, segments)
-    from training.evaluate import narration_report
+    from training.eval_narration import narration_report
 
     report = narration_report(bundle_dir, data, max_episodes)
     return {"metric": "category", "windows": report["windows"], "imagined": report["imagined"]["gt_accuracy"],
