@@ -168,41 +168,15 @@ def _adapter_with_prompts(adapter: Path, manifest: dict, out: Path) -> Path:
     return out
 
 
-def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int = 50) -> dict:
-    """Held-out narration accuracy of the bundle on its test episodes, from imagined latents. For the
-    simulator's tasks, the category the narration names (as `forewarn eval narration`); for any other
-    dataset, whether the label nearest the narration is the segment's own (its category when the
-    labels give one)."""
-    from training.narration_categories import narration_category
-
-    segments = [s for segs in labelling.dataset_segments(data).values() for s in segs]
-    task = Bundle.read_manifest(bundle_dir).get("training", {}).get("task", "")
-    try:
-        narration_category(task, segments[0].get("phase", ""), "")
-    except ValueError:
-        return _label_accuracy(bundle_dir, data, segments)
+def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int | None = None) -> dict:
+    """Held-out narration accuracy of the bundle on its test episodes (as `forewarn eval narration`: the
+    simulator's outcome categories for its tasks, the nearest labelled narration for any other data)."""
     from training.eval_narration import narration_report
 
     report = narration_report(bundle_dir, data, max_episodes)
-    return {"metric": "category", "windows": report["windows"], "imagined": report["imagined"]["gt_accuracy"],
-            "oracle": report["oracle"]["gt_accuracy"]}
-
-
-def _label_accuracy(bundle_dir: Path, data: Path, segments: list[dict]) -> dict:
-    import difflib
-
-    from training.vqa import held_out_narrated
-
-    label = {s.get("canonical_narration") or s["narration"]: s.get("category") or s["narration"] for s in segments}
-    vocabulary = sorted(label)
-
-    def nearest(text: str) -> str:
-        return max(vocabulary, key=lambda v: difflib.SequenceMatcher(None, text.lower(), v.lower()).ratio())
-
-    test, texts = held_out_narrated(Bundle.load(bundle_dir), data)
-    hits = [label[nearest(t)] == label[true] for t, true in zip(texts, test.narrations, strict=True)]
-    return {"metric": "nearest label", "windows": len(hits), "imagined": sum(hits) / max(len(hits), 1),
-            "examples": [{"true": a, "narrated": b} for a, b in list(zip(test.narrations, texts, strict=True))[:4]]}
+    return {"metric": report["metric"], "windows": report["windows"], "imagined": report["imagined"]["gt_accuracy"],
+            "oracle": report["oracle"]["gt_accuracy"], "per_category": report["imagined"]["per_category"],
+            "examples": report["imagined"]["examples"][:4]}
 
 
 def build(o: BuildOptions) -> dict:

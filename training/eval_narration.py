@@ -1,5 +1,6 @@
 """`forewarn eval narration`: the paper's narration table. A generated narration counts as correct when it
-names the window's true outcome category (training.narration_categories); each bundle is scored on
+names the window's true outcome category (training.narration_categories: the simulator's keyword
+rules, or the nearest labelled narration for a user's data); each bundle is scored on
 its held-out test episodes (or on every episode of a file it never saw, e.g. unseen scenes), from
 imagined latents (what the service sees) and from posterior latents of the real frames, with per-class
 accuracy and a confusion matrix."""
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from training.narration_categories import narration_category
+from training.narration_categories import categoriser, has_rules
 
 EPISODE_SETS = ("test", "all")
 LATENT_KINDS = {"imagined": "imagined latents", "oracle": "posterior latents"}
@@ -50,12 +51,14 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int | None = N
     training = b.manifest.get("training") or {}
     task = (dataset_info(data).get("env_args") or {}).get("task") or training.get("task", "")
     ws = windows(_episodes(b, data, episodes)[:max_episodes])
+    categorise = categoriser(task, [w.narration for w in ws], [w.category for w in ws])
     out = {"bundle": b.bundle_id, "trained_on": "oracle" if training.get("oracle") else "imagined",
-           "task": task, "data": str(data), "episodes": episodes, "windows": len(ws)}
+           "task": task, "data": str(data), "episodes": episodes, "windows": len(ws),
+           "metric": "category" if has_rules(task) else "nearest label"}
     for kind in LATENT_KINDS:
         latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
         texts = [t for i in range(0, len(ws), batch) for t in b.narrator.narrate(latents[i:i + batch])]
-        predicted = [narration_category(task, w.phase, t) or NO_CATEGORY for w, t in zip(ws, texts, strict=True)]
+        predicted = [categorise(w.phase, t) or NO_CATEGORY for w, t in zip(ws, texts, strict=True)]
         confusion: dict[str, Counter] = {}
         for w, p in zip(ws, predicted, strict=True):
             confusion.setdefault(w.category, Counter())[p] += 1

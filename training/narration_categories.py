@@ -1,11 +1,15 @@
 """The outcome category a narration names: keyword rules that map a narration to one of the
-simulator's outcome-category labels (sim/tasks/*: "handle_lift", "tines_pick", ...). Narration GT
-accuracy (a narration is correct when it names its segment's true category), the sensitivity eval's
-narrator candidates and the latency bench's same-outcome counts all read it."""
+simulator's outcome-category labels (sim/tasks/*: "handle_lift", "tines_pick", ...), and for a user's
+own data, which has no rules, the category of the most similar labelled narration. Narration GT
+accuracy (a narration is correct when it names its segment's true category), the narrator's model
+selection, the sensitivity eval's narrator candidates and the latency bench's same-outcome counts all
+read it."""
 
 from __future__ import annotations
 
+import difflib
 import re
+from collections.abc import Callable, Sequence
 
 # Ordered (category, pattern) rules per task: the first match wins, so failures that mention a part
 # ("lifts the cup by the handle but it slips out") are tested before the successes that name it.
@@ -44,3 +48,22 @@ def narration_category(task: str, phase: str, narration: str) -> str | None:
         raise ValueError(f"task: no category rules for {task!r} phase {phase!r}")
     text = narration.lower()
     return next((cat for cat, pattern in rules if re.search(pattern, text)), None)
+
+
+def has_rules(task: str) -> bool:
+    return task in _CATEGORY_RULES or any(k.startswith(f"{task}_") for k in _CATEGORY_RULES)
+
+
+def categoriser(task: str, narrations: Sequence[str], categories: Sequence[str]) -> Callable[[str, str], str | None]:
+    """(phase, narration) -> category: the task's keyword rules, or for a task without any (a user's
+    robot) the category of the labelled narration (`narrations`, `categories`) nearest to the text."""
+    if has_rules(task):
+        return lambda phase, text: narration_category(task, phase, text)
+    label = dict(zip(narrations, categories, strict=True))
+    vocabulary = sorted(label)
+
+    def nearest(phase: str, text: str) -> str:
+        text = text.lower()
+        return label[max(vocabulary, key=lambda v: difflib.SequenceMatcher(None, text, v.lower()).ratio())]
+
+    return nearest

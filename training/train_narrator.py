@@ -18,6 +18,7 @@ import json
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -35,7 +36,7 @@ from models.world_model import WorldModel
 from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
 from training.data import DataFileError
 from training.losses import narration_loss
-from training.narration_categories import narration_category
+from training.narration_categories import categoriser
 from training.vqa import VQASet, build_vqa
 
 BEST_FILE = "best.safetensors"  # in the checkpoint: the best validated trainable tensors
@@ -118,14 +119,13 @@ def balanced_weights(categories: list[str], power: float) -> torch.Tensor:
 
 
 @torch.no_grad()
-def validation_accuracy(lm: LatentLM, vqa: VQASet, batch: int) -> float:
+def validation_accuracy(lm: LatentLM, vqa: VQASet, batch: int, categorise: Callable[[str, str], str | None]) -> float:
     """Share of windows whose greedy narration names their true outcome category."""
     lm.eval()
     narrator = Narrator(lm)
     texts = [t for i in range(0, len(vqa), batch) for t in narrator.narrate(vqa.latents[i:i + batch])]
     lm.train()
-    hits = [narration_category(vqa.task, ph, t) == c for ph, t, c in zip(vqa.phases, texts, vqa.categories,
-                                                                         strict=True)]
+    hits = [categorise(ph, t) == c for ph, t, c in zip(vqa.phases, texts, vqa.categories, strict=True)]
     return sum(hits) / max(len(hits), 1)
 
 
@@ -182,6 +182,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                   else trainable.state_dict())
     print(f"{len(train_set)} train / {len(val_set)} val / {len(sets['test'])} test windows", flush=True)
     weights = balanced_weights(train_set.categories, balance)
+    categorise = categoriser(train_set.task, train_set.narrations, train_set.categories)
     gen = torch.Generator().manual_seed(seed * 1_000_003 + state["step"])  # a resumed run draws new batches
     losses: list[float] = []
     t_run = time.time() - state["train_seconds"]
@@ -196,7 +197,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
         nonlocal best_state
         record = {"step": state["step"], "epoch": state["step"] / steps_per_epoch,
                   "train_loss": sum(losses) / max(len(losses), 1), "val_loss": validation_loss(lm, val_set, batch),
-                  "val_accuracy": validation_accuracy(lm, val_set, 2 * batch), "seconds": round(time.time() - t0, 1)}
+                  "val_accuracy": validation_accuracy(lm, val_set, 2 * batch, categorise),
+                  "seconds": round(time.time() - t0, 1)}
         state["history"].append(record)
         losses.clear()
         best = state["best"]
