@@ -38,16 +38,20 @@ class BuildOptions:
     preset: str = "small"
     wm_steps: int | None = None
     wm_minutes: float | None = None
+    wm_patience: int | None = None
     backbone: str = DEFAULT_BACKBONE
     narrator_epochs: int = 10
     narrator_minutes: float = 15.0
     narrator_batch: int = 8
     val_every: int | None = None
+    narrator_patience: int | None = None
+    balance: float = 0.5
     verifier_from: list[Path] = field(default_factory=list)
     train_verifier: bool = False
     verifier_steps: int = 3000
     verifier_minutes: float = 60.0
     seed: int = 0
+    split_seed: int = 0
     device: str | None = None
     progress: bool = True
 
@@ -191,20 +195,22 @@ def build(o: BuildOptions) -> dict:
 
     def world_model() -> dict:
         report = train_world_model.train(data=data, out=wm_dir, preset=o.preset, steps=o.wm_steps, seed=o.seed,
-                                         split_seed=o.seed, minutes=o.wm_minutes, device=o.device,
-                                         progress=o.progress)
+                                         split_seed=o.split_seed, minutes=o.wm_minutes, patience=o.wm_patience,
+                                         device=o.device, progress=o.progress)
         history = report.get("history") or [{}]
         return {"steps": history[-1].get("step"), "val_loss": history[-1].get("val_loss"),
                 "open_loop_mse": report.get("open_loop_mean")}
 
     wm = stages.run("world model", {"data": data_id, "preset": o.preset, "steps": o.wm_steps,
-                                    "minutes": o.wm_minutes, "seed": o.seed}, world_model)
+                                    "minutes": o.wm_minutes, "patience": o.wm_patience, "seed": o.seed,
+                                    "split_seed": o.split_seed}, world_model)
     lora, cross = resolve_verifier(o, stages)
 
     def narrator() -> dict:
         info = train_narrator.train(data=data, world_model=wm_dir, out=o.out, verifier=lora, backbone=o.backbone,
                                     minutes=o.narrator_minutes, epochs=o.narrator_epochs, batch=o.narrator_batch,
-                                    seed=o.seed, split_seed=o.seed, device=o.device, val_every=o.val_every,
+                                    seed=o.seed, split_seed=o.split_seed, device=o.device, val_every=o.val_every,
+                                    patience=o.narrator_patience, balance=o.balance,
                                     checkpoint=o.work / "narrator_checkpoint")
         if info["stopped"] == "interrupted":  # the bundle holds the best so far; a rerun resumes
             raise KeyboardInterrupt
@@ -215,7 +221,8 @@ def build(o: BuildOptions) -> dict:
 
     narr = stages.run("narrator", {"data": data_id, "world_model": wm, "backbone": o.backbone,
                                    "epochs": o.narrator_epochs, "minutes": o.narrator_minutes,
-                                   "batch": o.narrator_batch, "seed": o.seed, "out": str(o.out),
+                                   "batch": o.narrator_batch, "seed": o.seed, "split_seed": o.split_seed,
+                                   "patience": o.narrator_patience, "balance": o.balance, "out": str(o.out),
                                    "verifier": [str(lora), str(cross)]}, narrator)
     accuracy = stages.run("narration accuracy", {"bundle": Bundle.read_manifest(o.out)["id"], "data": data_id},
                           lambda: narration_accuracy(o.out, data))

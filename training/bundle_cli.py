@@ -40,18 +40,24 @@ def _build_arguments(b: argparse.ArgumentParser) -> None:
     b.add_argument("--preset", choices=sorted(PRESETS), default="small", help="world-model preset")
     b.add_argument("--wm-steps", type=int, help="world-model gradient steps (default: the preset's)")
     b.add_argument("--wm-minutes", type=float, help="world-model time budget")
+    b.add_argument("--wm-patience", type=int, help="stop the world model after N validations without improvement")
     b.add_argument("--backbone", default=DEFAULT_BACKBONE, help="narrator LM: built-in name or a local HF directory")
     b.add_argument("--narrator-epochs", type=int, default=10)
     b.add_argument("--narrator-minutes", type=float, default=15.0, help="narrator time budget (training only)")
     b.add_argument("--narrator-batch", type=int, default=8)
     b.add_argument("--val-every", type=int, help="narrator validation every N steps (default: once per epoch)")
+    b.add_argument("--narrator-patience", type=int, help="stop the narrator after N validations without a better one")
+    b.add_argument("--balance", type=float, default=0.5,
+                   help="narrator class-balanced sampling: window weight count(category)**-BALANCE")
     b.add_argument("--verifier-from", type=Path, nargs="+", default=[],
                    help="reuse a verifier: a bundle (its verifier adapter and cross-encoder), a train-task-verifier "
                         "run, or a train-verifier adapter")
     b.add_argument("--train-verifier", action="store_true", help="train a cross-encoder verifier (slow: ~70 min CPU)")
     b.add_argument("--verifier-steps", type=int, default=3000)
     b.add_argument("--verifier-minutes", type=float, default=60.0)
-    b.add_argument("--seed", type=int, default=0, help="seed of every stage and of the episode split")
+    b.add_argument("--seed", type=int, default=0, help="seed of every training stage")
+    b.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the train/val/test episode split (keep it when varying --seed)")
     b.add_argument("--threads", type=int, help="torch CPU threads")
     b.add_argument("--device", help="cpu or cuda (default: cuda when available)")
 
@@ -72,7 +78,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_build(args: argparse.Namespace) -> int:
     from training.bundle_build import BuildOptions, build, summary
-    from training.data import DataFileError
 
     if args.threads:
         import torch
@@ -82,7 +87,7 @@ def run_build(args: argparse.Namespace) -> int:
     options["work"] = args.work or Path("runs") / args.out.name
     try:
         report = build(BuildOptions(**options))
-    except (DataFileError, BundleError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:  # DataFileError, BundleError, a checkpoint of other settings
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(summary(report))
