@@ -16,7 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train-verifier": ("training.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
     "train-task-verifier": ("training.train_task_verifier",
                             "train a cross-encoder verifier on contrasting tasks (the task decides its answer)"),
-    "bundle": ("training.bundle_cli", "change a bundle: another verifier adapter, float16 storage"),
+    "bundle": ("training.bundle_cli", "build a bundle from a dataset, or change one (verifier, float16 storage)"),
     "eval": ("training.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
     "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
     "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),
