@@ -4,8 +4,9 @@ colour, a larger object, another table texture), beside the same measurements in
 Per variation it generates a held-out dataset with the simulator's scene variations (seed 1000, cached
 under data/scene/), scores the bundle's narrations of every episode (forewarn eval narration
 --episodes all) and runs closed-loop steering trials of the task's training description with the
-bundle in this process (loaded as `forewarn serve` loads it). The in-distribution row uses the
-bundle's held-out test episodes and the default scene, with the same trials and seed. Writes
+bundle in this process (loaded as `forewarn serve` loads it). The in-distribution row is a dataset of
+the same seed in the training scene, so every row narrates the same episodes and only the scene
+differs; its steering trials are the same seeded trials too. Writes
 bench/results/scene_shift_<task>.{json,md}.
 
     python -m bench.scene_shift --task cup --bundle bundles/cup --trials 20
@@ -58,8 +59,8 @@ def markdown(result: dict) -> str:
     rows = result["rows"]
     base = rows[0]
     lines = [f"# Scene shift, {result['task']} ({result['bundle']})", "",
-             f"Narration: GT accuracy of the bundle's narrations from imagined latents (in distribution: its "
-             f"held-out test episodes; shifted: every episode of a dataset generated with seed {DATA_SEED}). "
+             f"Narration: GT accuracy of the bundle's narrations from imagined latents on every episode of a "
+             f"dataset generated with seed {DATA_SEED} in each scene (the same episodes; training data: seed 0). "
              f"Steering: closed-loop success of `{result['spec']}`, {result['trials']} trials, FOREWARN in "
              "process. Delta: against the training scene.", "",
              "| scene | variation | narration windows | narration accuracy | delta | per class | steering | delta |",
@@ -83,7 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", choices=sorted(VARIATIONS), required=True)
     p.add_argument("--bundle", type=Path, required=True)
-    p.add_argument("--data", type=Path, help="the bundle's training data (default data/<task>.hdf5)")
     p.add_argument("--episodes", type=int, default=60, help="episodes per shifted dataset")
     p.add_argument("--trials", type=int, default=20, help="closed-loop trials per scene (0: narration only)")
     p.add_argument("--seed", type=int, default=0, help="closed-loop trial seed (the same in every scene)")
@@ -97,11 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     scenes = {IN_DISTRIBUTION: []} | {k: v for k, v in VARIATIONS[args.task].items() if not args.only or k in args.only}
     rows = []
     for name, scene in scenes.items():
-        if name == IN_DISTRIBUTION:
-            narration = narration_report(args.bundle, args.data or Path(f"data/{args.task}.hdf5"))
-        else:
-            path = scene_dataset(args.task, name, scene, args.episodes, args.workers)
-            narration = narration_report(args.bundle, path, episodes="all")
+        path = scene_dataset(args.task, name, scene, args.episodes, args.workers)
+        narration = narration_report(args.bundle, path, episodes="all")
         row = {"scene": name, "variation": scene, "narration": {k: narration["imagined"][k] for k in
                                                                  ("gt_accuracy", "per_category", "counts")}
                | {"windows": narration["windows"]}}
