@@ -17,7 +17,8 @@ paths:
               schema: {}
   /readyz:
     get:
-      summary: 'readiness: 200 once the bundle is loaded and warmed up'
+      summary: 'readiness: 200 once the bundle is loaded and warmed up and, with zenoh on, the zenoh bridge
+        is open'
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -26,7 +27,7 @@ paths:
             application/json:
               schema: {}
         '503':
-          description: loading, failed or shutting down
+          description: loading, failed or shutting down; `not_ready` names the parts (engine, zenoh)
   /metrics:
     get:
       summary: Prometheus metrics
@@ -302,26 +303,59 @@ components:
       additionalProperties: false
       properties:
         images:
-          additionalProperties:
-            description: image [H,W,3] uint8 RGB
-            items:
-              items:
-                items:
-                  maximum: 255
-                  minimum: 0
-                  type: integer
-                type: array
-              type: array
-            type: array
-          description: camera name -> [H,W,3] uint8 image
+          description: camera name -> image, for each of the bundle's cameras front, wrist
           title: Images
           type: object
+          properties:
+            front:
+              description: image [64,64,3] uint8 RGB
+              items:
+                items:
+                  items:
+                    maximum: 255
+                    minimum: 0
+                    type: integer
+                  type: array
+                  minItems: 3
+                  maxItems: 3
+                type: array
+                minItems: 64
+                maxItems: 64
+              type: array
+              minItems: 64
+              maxItems: 64
+            wrist:
+              description: image [64,64,3] uint8 RGB
+              items:
+                items:
+                  items:
+                    maximum: 255
+                    minimum: 0
+                    type: integer
+                  type: array
+                  minItems: 3
+                  maxItems: 3
+                type: array
+                minItems: 64
+                maxItems: 64
+              type: array
+              minItems: 64
+              maxItems: 64
+          required:
+          - front
+          - wrist
+          additionalProperties: false
+          minProperties: 1
         proprio:
           description: proprio [D], float32, robot units
           items:
             type: number
+            minimum: -1000000.0
+            maximum: 1000000.0
           title: Proprio
           type: array
+          minItems: 8
+          maxItems: 8
       required:
       - images
       - proprio
@@ -349,6 +383,7 @@ components:
           anyOf:
           - exclusiveMinimum: 0
             type: number
+            maximum: 60000.0
           - type: 'null'
           default: null
           description: answer within this many ms or get 504
@@ -366,22 +401,33 @@ components:
           minLength: 1
           title: Task
           type: string
+          maxLength: 2000
+          pattern: \S
         observation:
           $ref: '#/components/schemas/Observation'
         plans:
-          description: plans [N,T,A], float32, the robot's action space
+          description: plans [N,64,8] (N from 1 to 256), float32, the robot's action space
           items:
             items:
               items:
                 type: number
+                minimum: -1000000.0
+                maximum: 1000000.0
               type: array
+              minItems: 8
+              maxItems: 8
             type: array
+            minItems: 64
+            maxItems: 64
           title: Plans
           type: array
+          minItems: 1
+          maxItems: 256
         k:
           anyOf:
           - minimum: 1
             type: integer
+            maximum: 16
           - type: 'null'
           default: null
           description: number of modes (default in /info)
@@ -401,6 +447,7 @@ components:
           anyOf:
           - exclusiveMinimum: 0
             type: number
+            maximum: 60000.0
           - type: 'null'
           default: null
           description: answer within this many ms or get 504
@@ -416,15 +463,23 @@ components:
         observation:
           $ref: '#/components/schemas/Observation'
         plans:
-          description: plans [N,T,A], float32, the robot's action space
+          description: plans [N,64,8] (N from 1 to 256), float32, the robot's action space
           items:
             items:
               items:
                 type: number
+                minimum: -1000000.0
+                maximum: 1000000.0
               type: array
+              minItems: 8
+              maxItems: 8
             type: array
+            minItems: 64
+            maxItems: 64
           title: Plans
           type: array
+          minItems: 1
+          maxItems: 256
         return:
           $ref: '#/components/schemas/ReturnFlags'
       required:
@@ -439,6 +494,7 @@ components:
           anyOf:
           - exclusiveMinimum: 0
             type: number
+            maximum: 60000.0
           - type: 'null'
           default: null
           description: answer within this many ms or get 504
@@ -456,6 +512,8 @@ components:
           minLength: 1
           title: Task
           type: string
+          maxLength: 2000
+          pattern: \S
         observation:
           anyOf:
           - $ref: '#/components/schemas/Observation'
@@ -463,14 +521,22 @@ components:
           default: null
         plans:
           anyOf:
-          - description: plans [N,T,A], float32, the robot's action space
+          - description: plans [N,64,8] (N from 1 to 256), float32, the robot's action space
             items:
               items:
                 items:
                   type: number
+                  minimum: -1000000.0
+                  maximum: 1000000.0
                 type: array
+                minItems: 8
+                maxItems: 8
               type: array
+              minItems: 64
+              maxItems: 64
             type: array
+            minItems: 1
+            maxItems: 256
           - type: 'null'
           default: null
           title: Plans
@@ -478,8 +544,12 @@ components:
           anyOf:
           - items:
               type: string
+              minLength: 1
+              maxLength: 2000
+              pattern: \S
             minItems: 1
             type: array
+            maxItems: 26
           - type: 'null'
           default: null
           description: judge these instead of imagining plans
@@ -488,6 +558,49 @@ components:
       - task
       title: VerifyRequest
       type: object
+      oneOf:
+      - allOf:
+        - required:
+          - observation
+          properties:
+            observation:
+              not:
+                type: 'null'
+        - required:
+          - plans
+          properties:
+            plans:
+              not:
+                type: 'null'
+        not:
+          required:
+          - narrations
+          properties:
+            narrations:
+              not:
+                type: 'null'
+      - allOf:
+        - required:
+          - narrations
+          properties:
+            narrations:
+              not:
+                type: 'null'
+        not:
+          anyOf:
+          - required:
+            - observation
+            properties:
+              observation:
+                not:
+                  type: 'null'
+          - required:
+            - plans
+            properties:
+              plans:
+                not:
+                  type: 'null'
+      description: give either observation + plans, or narrations
     BatchInfo:
       properties:
         size:

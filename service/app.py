@@ -35,6 +35,7 @@ from .engine import Engine, Job
 from .errors import Problem, error_item
 from .logging_setup import request_context
 from .metrics import Metrics
+from .request_schema import Shapes, narrow
 from .schemas import (
     REQUEST_ID_PATTERN,
     NarrateRequest,
@@ -222,6 +223,8 @@ DOC_MODELS = (SteerRequest, NarrateRequest, VerifyRequest, SteerResponse, Narrat
 
 
 def build_openapi(app: FastAPI) -> dict:
+    """The OpenAPI document of this server: its bundle's shapes (from bundle.json, before the weights
+    load) and its limits, in the request schemas."""
     if app.openapi_schema:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
@@ -231,6 +234,8 @@ def build_openapi(app: FastAPI) -> dict:
         js = model.model_json_schema(by_alias=True, ref_template="#/components/schemas/{model}")
         schemas.update(js.pop("$defs", {}))
         schemas[model.__name__] = js
+    settings, spec = app.state.settings, app.state.engine.spec
+    narrow(schemas, settings, Shapes.from_manifest(spec.manifest) if spec else Shapes.of_bundle_dir(settings.bundle))
     components["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer",
                                                 "description": "only when the server has an API key"}}
     app.openapi_schema = schema

@@ -4,12 +4,14 @@ validation as numpy arrays of the wire dtype; the response models document what 
 
 from __future__ import annotations
 
+import itertools
 from typing import Annotated, Any
 
 import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     PlainValidator,
@@ -37,11 +39,23 @@ def _number_array(value: Any, ndim: int, what: str) -> np.ndarray:
         raise PydanticCustomError("array", f"must be a {what} array of numbers, got dtype {arr.dtype}")
     if arr.ndim != ndim:
         raise PydanticCustomError("array", f"must be a {what} array ({ndim} dimensions), got shape {list(arr.shape)}")
+    if isinstance(value, list) and _holds_bool(value, ndim):  # numpy would read true as 1
+        raise PydanticCustomError("array", f"must be a {what} array of numbers, got a boolean")
     return arr
+
+
+def _holds_bool(nested: list, ndim: int) -> bool:
+    """Whether a rectangular nested list of depth `ndim` holds a bool among its numbers."""
+    items = iter(nested)
+    for _ in range(ndim - 1):
+        items = itertools.chain.from_iterable(items)
+    return any(type(x) is bool for x in items)
 
 
 def _finite_float32(value: Any, ndim: int, what: str) -> np.ndarray:
     arr = _number_array(value, ndim, what)
+    if arr.dtype.kind == "b":  # a typed (msgpack) bool array
+        raise PydanticCustomError("array", f"must be a {what} array of numbers, got booleans")
     with np.errstate(over="ignore"):
         out = arr.astype(np.float32)
     bad = ~np.isfinite(out)
@@ -53,7 +67,11 @@ def _finite_float32(value: Any, ndim: int, what: str) -> np.ndarray:
 
 def _image(value: Any) -> np.ndarray:
     arr = _number_array(value, 3, "[H,W,3] uint8")
-    if arr.dtype.kind not in "ui":
+    # JSON numbers carry no type: 200.0 is the integer 200 (as JSON Schema says) and 200.5 no pixel; a typed
+    # (msgpack) array must have an integer dtype
+    whole = (not isinstance(value, np.ndarray) and arr.dtype.kind == "f"
+             and bool(np.all(np.isfinite(arr) & (arr == np.round(arr)))))
+    if arr.dtype.kind not in "ui" and not whole:
         raise PydanticCustomError("dtype", f"must hold uint8 pixel values 0..255, got dtype {arr.dtype}")
     if arr.shape[-1] != 3:
         raise PydanticCustomError("array", f"must be [H,W,3] (RGB), got shape {list(arr.shape)}")
@@ -122,10 +140,16 @@ class _Task(_Request):
         return _utf8(v)
 
 
+def _integral(v: Any) -> Any:
+    """JSON's 4.0 is the integer 4 (JSON Schema's "integer" says so); 4.5, "4" and true stay refused."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
 class SteerRequest(_Task):
     observation: Observation
     plans: Plans
-    k: StrictInt | None = Field(None, ge=1, description="number of modes (default in /info)")
+    k: Annotated[StrictInt, Field(ge=1), BeforeValidator(_integral)] | None = Field(
+        None, description="number of modes (default in /info)")
     return_: ReturnFlags = Field(default_factory=ReturnFlags, alias="return")
 
 

@@ -70,6 +70,8 @@ class Settings(ModelSettings):
     max_task_chars: int = Field(2000, ge=1)
     max_narrations: int = Field(MAX_OPTIONS, ge=1, le=MAX_OPTIONS,
                                 description="most narrations per text-only verify request")
+    max_abs_value: float = Field(1e6, gt=0, description="plans and proprio values beyond +-this are refused "
+                                 "(422): far outside any robot's units, they overflow the models in float32")
     max_deadline_ms: float = Field(60_000, gt=0)
     default_deadline_ms: float = Field(30_000, gt=0)
 
@@ -151,6 +153,7 @@ class Settings(ModelSettings):
             "max_k": self.max_k,
             "max_task_chars": self.max_task_chars,
             "max_narrations": self.max_narrations,
+            "max_abs_value": self.max_abs_value,
             "max_deadline_ms": self.max_deadline_ms,
             "default_deadline_ms": self.default_deadline_ms,
         }

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 from forewarn_client import codec
 
 from .errors import error_item, field_problem
@@ -62,12 +63,18 @@ def check_request(req: SteerRequest | NarrateRequest | VerifyRequest, spec: Mode
         raise field_problem(413, too_large)
 
     errors = []
+    obs = getattr(req, "observation", None)
+    proprio = getattr(obs, "proprio", None)
+    for loc, values in ((["body", "plans"], plans), (["body", "observation", "proprio"], proprio)):
+        beyond = np.argwhere(np.abs(values) > settings.max_abs_value) if values is not None else ()
+        if len(beyond):
+            errors.append(error_item(loc, f"values must lie within +-{settings.max_abs_value:g}, first beyond at "
+                                          f"index {[int(i) for i in beyond[0]]}"))
     if req.deadline_ms is not None and req.deadline_ms > settings.max_deadline_ms:
         errors.append(error_item(["body", "deadline_ms"], f"must be <= {settings.max_deadline_ms:g}"))
     if narrations is not None:
         errors += [error_item(["body", "narrations", i], "must not be blank")
                    for i, n in enumerate(narrations) if not n.strip()]
-    obs = getattr(req, "observation", None)
     if obs is not None:
         for cam in obs.images:
             if cam not in spec.cameras:

@@ -4,7 +4,8 @@ replica can be killed, restarted on its ports and have its memory read), over on
 Servers: `server` (API key, zenoh on a loopback port, a small queue and 2 s read timeout) for the
 fuzzing, corpus, load and security tests; `fleet` (two zenoh replicas, and one server whose zenoh
 router is unreachable) for the fault tests; `pair` (two zenoh replicas connected to each other) for
-the stall tests. All that a session needs start together (`launched`)."""
+the stall tests; `small_server` (16 x 16 pixel images, small limits) for schemathesis, whose generator
+cannot build 64 x 64 x 3 images in useful time. All that a session needs start together (`launched`)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,9 @@ AUTH = {"Authorization": f"Bearer {API_KEY}"}
 SERVER_SETTINGS = {"api_key": API_KEY, "max_plans": 32, "max_k": 8, "max_task_chars": 300, "max_narrations": 8,
                    "max_body_bytes": 2_000_000, "default_k": 4, "narration_tokens": 8, "queue_size": 8,
                    "max_batch": 4, "read_timeout_s": 2.0, "stats_interval_s": 0.5}
+# schemathesis builds requests up to the limits: a few plans of 64 x 8, short strings
+SMALL_SETTINGS = {"max_plans": 4, "max_k": 4, "max_task_chars": 40, "max_narrations": 4, "default_k": 2,
+                  "narration_tokens": 4, "queue_size": 16, "max_batch": 4}
 
 
 def zenoh_session(connect: list[str], extra: dict | None = None):
@@ -45,6 +49,19 @@ def bundle_dir(tmp_path_factory) -> Path:
     from models.bundle import make_tiny_bundle
 
     return make_tiny_bundle(tmp_path_factory.mktemp("reliability") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def small_bundle_dir(tmp_path_factory) -> Path:
+    """A tiny random bundle with 16 x 16 images: make_tiny_bundle takes no image size, so its preset is
+    widened while it runs (the real code, another configuration)."""
+    from unittest import mock
+
+    from models.bundle import make_tiny_bundle
+    from models.world_model import PRESETS
+
+    with mock.patch.dict(PRESETS["tiny"], image_size=16):
+        return make_tiny_bundle(tmp_path_factory.mktemp("reliability-small") / "tiny16")
 
 
 @pytest.fixture(scope="session")
@@ -70,6 +87,10 @@ def launched(request, bundle_dir, logs):
         servers["lonely"] = ServerProcess(bundle_dir, server_id="rel-lonely", zenoh=True, zenoh_mode="client",
                                           zenoh_connect=(f"tcp/127.0.0.1:{free_port()}",), settings=base,
                                           log_dir=logs)
+    if "small_server" in wanted:
+        small = request.getfixturevalue("small_bundle_dir")
+        servers["small"] = ServerProcess(small, server_id="rel-small", settings={**SMALL_SETTINGS, "api_key": API_KEY},
+                                         log_dir=logs)
     if "pair" in wanted:
         servers["p1"] = ServerProcess(bundle_dir, server_id="rel-p1", zenoh=True, settings=base, log_dir=logs)
         servers["p2"] = ServerProcess(bundle_dir, server_id="rel-p2", zenoh=True,
@@ -93,6 +114,11 @@ def fleet(launched) -> dict[str, ServerProcess]:
     lonely = launched["lonely"]  # never ready: its zenoh router is missing; /info answers once the model is
     wait_ready(lonely.url, 180, lonely.exited, probe="/info")
     return {"lonely": lonely, **{name: launched[name].wait_ready() for name in ("a", "b")}}
+
+
+@pytest.fixture(scope="session")
+def small_server(launched) -> ServerProcess:
+    return launched["small"].wait_ready()
 
 
 @pytest.fixture(scope="session")

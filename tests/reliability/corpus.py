@@ -108,7 +108,7 @@ CASES: list[Bad] = [
     Bad("integer with 5000 digits (JSON)", lambda b: codec.encode_json(_with(b, "steer", ("k",), 1)).replace(
         b'"k":1', b'"k":' + b"9" * 5000), ["body"], content_type=JSON),
     # ---- images and proprio
-    Bad("float image", _steer(("observation", "images", "front"), np.zeros((64, 64, 3), np.float32)), FRONT),
+    Bad("float image", _steer(("observation", "images", "front"), np.full((64, 64, 3), 0.5, np.float32)), FRONT),
     Bad("pixel value 300 (JSON)", _steer(("observation", "images", "front"), [[[300, 0, 0]] * 64] * 64,
                                          as_json=True), FRONT, content_type=JSON),
     Bad("image 32x32", _steer(("observation", "images", "front"), np.zeros((32, 32, 3), np.uint8)), FRONT),

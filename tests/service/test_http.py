@@ -204,7 +204,7 @@ BAD_REQUESTS = {
     "missing camera": (dict(observation__images__wrist=None), ["body", "observation", "images"]),
     "image size": (dict(observation__images__front=np.zeros((32, 32, 3), np.uint8)),
                    ["body", "observation", "images", "front"]),
-    "image float": (dict(observation__images__front=np.zeros((64, 64, 3), np.float32)),
+    "image float": (dict(observation__images__front=np.full((64, 64, 3), 0.5, np.float32)),
                     ["body", "observation", "images", "front"]),
     "proprio dim": (dict(observation__proprio=np.zeros(5, np.float32)), ["body", "observation", "proprio"]),
     "proprio NaN": (dict(observation__proprio=np.array([np.nan] * 8)), ["body", "observation", "proprio"]),
