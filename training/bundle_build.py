@@ -39,6 +39,7 @@ class BuildOptions:
     wm_steps: int | None = None
     wm_minutes: float | None = None
     wm_patience: int | None = None
+    world_model: Path | None = None  # a trained world model to use instead of training one
     backbone: str = DEFAULT_BACKBONE
     narrator_epochs: int = 10
     narrator_minutes: float = 15.0
@@ -191,19 +192,24 @@ def build(o: BuildOptions) -> dict:
     stages = Stages(o.work / "build.json")
     data = prepare_data(o, stages)
     data_id = _file_digest(data)
-    wm_dir = o.work / "world_model"
+    wm_dir = o.world_model or o.work / "world_model"
 
     def world_model() -> dict:
-        report = train_world_model.train(data=data, out=wm_dir, preset=o.preset, steps=o.wm_steps, seed=o.seed,
-                                         split_seed=o.split_seed, minutes=o.wm_minutes, patience=o.wm_patience,
-                                         device=o.device, progress=o.progress)
-        history = report.get("history") or [{}]
-        return {"steps": history[-1].get("step"), "val_loss": history[-1].get("val_loss"),
-                "open_loop_mse": report.get("open_loop_mean")}
+        if o.world_model is not None:  # trained elsewhere (e.g. on a GPU): its own report says how
+            report = json.loads((wm_dir / "training_report.json").read_text())
+        else:
+            report = train_world_model.train(data=data, out=wm_dir, preset=o.preset, steps=o.wm_steps, seed=o.seed,
+                                             split_seed=o.split_seed, minutes=o.wm_minutes, patience=o.wm_patience,
+                                             device=o.device, progress=o.progress)
+        best = report.get("best") or {}
+        return {"steps": report.get("steps_run"), "val_loss": best.get("val_loss"), "best_step": best.get("step"),
+                "stopped": report.get("stopped"), "open_loop_mse": report.get("open_loop_mean")}
 
-    wm = stages.run("world model", {"data": data_id, "preset": o.preset, "steps": o.wm_steps,
-                                    "minutes": o.wm_minutes, "patience": o.wm_patience, "seed": o.seed,
-                                    "split_seed": o.split_seed}, world_model)
+    inputs = ({"reused": str(o.world_model), "weights": _file_digest(wm_dir / "world_model.safetensors")}
+              if o.world_model is not None else
+              {"data": data_id, "preset": o.preset, "steps": o.wm_steps, "minutes": o.wm_minutes,
+               "patience": o.wm_patience, "seed": o.seed, "split_seed": o.split_seed})
+    wm = stages.run("world model", inputs, world_model)
     lora, cross = resolve_verifier(o, stages)
 
     def narrator() -> dict:

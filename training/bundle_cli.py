@@ -41,6 +41,8 @@ def _build_arguments(b: argparse.ArgumentParser) -> None:
     b.add_argument("--wm-steps", type=int, help="world-model gradient steps (default: the preset's)")
     b.add_argument("--wm-minutes", type=float, help="world-model time budget")
     b.add_argument("--wm-patience", type=int, help="stop the world model after N validations without improvement")
+    b.add_argument("--world-model", type=Path,
+                   help="use this trained world model (forewarn train-world-model --out DIR) instead of training one")
     b.add_argument("--backbone", default=DEFAULT_BACKBONE, help="narrator LM: built-in name or a local HF directory")
     b.add_argument("--narrator-epochs", type=int, default=10)
     b.add_argument("--narrator-minutes", type=float, default=15.0, help="narrator time budget (training only)")

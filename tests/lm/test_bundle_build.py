@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from bench.harness import ServerProcess
 from models.bundle import BACKBONE_DIR, Bundle
@@ -108,3 +109,19 @@ def test_a_narrated_hdf5_builds_without_labels_and_is_scored_by_outcome_category
     assert report["narration_accuracy"]["metric"] == "category" and 0 <= report["narration_accuracy"]["oracle"] <= 1
     assert "import" not in report["stage_seconds"] and "labels" not in report["stage_seconds"]
     assert Bundle.read_manifest(tmp_path / "cup")["verifier"]["kind"] == "base"  # no verifier given: zero-shot
+
+
+def test_a_world_model_trained_elsewhere_is_used_as_it_is(built, dataset, tiny_bundle, tmp_path, capsys):
+    wm = built["work"] / "world_model"
+    weights = (wm / "world_model.safetensors").read_bytes()
+    out, work = tmp_path / "bundle", tmp_path / "work"
+    assert forewarn(build_args(*dataset, out, work, tiny_bundle, "--world-model", str(wm))) == 0
+    assert "== world model\n" in capsys.readouterr().out
+    assert (wm / "world_model.safetensors").read_bytes() == weights  # not trained further
+    assert not (work / "world_model").exists()
+    report = json.loads((work / "report.json").read_text())
+    assert report["world_model"]["steps"] == 4
+    from models.world_model import WorldModel
+
+    served, source = Bundle.load(out).world_model.state_dict(), WorldModel.load(wm).state_dict()
+    assert served.keys() == source.keys() and all(torch.equal(served[k], source[k]) for k in source)
