@@ -1,13 +1,22 @@
-"""Load: C concurrent clients for D seconds over mixed endpoints and both encodings (JSON, msgpack)
-against a real `forewarn serve` process on loopback.
+"""Load: C concurrent clients for D seconds against real `forewarn serve` processes on loopback.
 
-Every request carries its own X-Request-Id. The run checks that each request got exactly one answer
-(200, or 429/503 with Retry-After) that echoes its id, that no id came back twice, and that the server
-counted exactly the requests that were sent; it reports p50/p99 per endpoint and the server's RSS at
-start and end. Prints a table and writes JSON to bench/results/load.json.
+Without --fault: mixed endpoints and both encodings (JSON, msgpack) over HTTP to one server. Every
+request carries its own X-Request-Id; the run checks that each got exactly one answer (200, 429/503
+with Retry-After, or 504 at its deadline) that echoes its id, that no id came back twice, and that the
+server counted exactly the requests that were sent.
 
-    python -m bench.load                          # 16 clients, 60 s, a tiny random bundle
-    python -m bench.load --bundle bundles/cup --clients 16 --duration 60
+With --fault kill|stall: two zenoh replicas (the second connected to the first); half the clients
+steer through zenoh queries (following the liveliness tokens, failing over), half are robots on pub/sub
+(P/robots/<id>/steer/request -> result). A third into the run the first replica is killed (SIGKILL),
+or stopped (SIGSTOP) for a third of the run and then continued. Every request must be answered (a
+result or a problem) before its deadline + 1 s, and no request answered twice.
+
+Both report p50/p95/p99, the (surviving) server's RSS at start and end and the load average, print a
+table and write JSON (bench/results/load[_<bundle>][_<fault>].json); --table writes load.md from them.
+
+    python -m bench.load                              # 16 clients, 60 s, a tiny random bundle
+    python -m bench.load --bundle bundles/cup --fault stall
+    python -m bench.load --table
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ import argparse
 import json
 import os
 import re
+import signal
 import sys
 import tempfile
 import threading
@@ -25,11 +35,14 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from forewarn_client import codec
+from forewarn_client import Client, ServerError, TransportError, codec
 
 from bench.harness import REPO, ServerProcess
 
-ANSWERS = (200, 429, 503)  # the only statuses a well-formed request may get under load
+ANSWERS = (200, 429, 503, 504)  # the only statuses a well-formed request may get under load (504: its deadline)
+RESULTS = REPO / "bench" / "results"
+ANSWER_GRACE_S = 1.0  # a request's answer must come before its deadline + this
+WARM_UP = 1 / 6  # RSS growth is measured from this far into a run (the first requests allocate buffers)
 MIX = (("steer", 8), ("narrate", 3), ("verify_text", 3), ("verify_plans", 2), ("info", 2), ("healthz", 2))
 
 
@@ -71,7 +84,8 @@ class LoadReport:
     duration_s: float
     outcomes: list[Outcome] = field(default_factory=list)
     server_counted: int | None = None
-    rss_mb_start: float | None = None
+    rss_mb_ready: float | None = None  # before the first request
+    rss_mb_start: float | None = None  # after the warm-up
     rss_mb_end: float | None = None
 
     def problems(self) -> list[str]:
@@ -110,14 +124,15 @@ class LoadReport:
         return {"clients": self.clients, "duration_s": self.duration_s, "requests": len(self.outcomes),
                 "answered_200": len(ok_all), "rate_per_s": len(self.outcomes) / self.duration_s,
                 "lost": sum(o.status is None for o in self.outcomes), "problems": self.problems(),
-                "server_counted": self.server_counted, "rss_mb_start": self.rss_mb_start,
+                "server_counted": self.server_counted, "rss_mb_ready": self.rss_mb_ready,
+                "rss_mb_start": self.rss_mb_start,
                 "rss_mb_end": self.rss_mb_end, "latency_ms_200": _percentiles(ok_all), "by_endpoint": by_kind}
 
 
 def _percentiles(ms: list[float]) -> dict:
     if not ms:
-        return {"n": 0, "p50": None, "p99": None}
-    return {"n": len(ms), "p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99))}
+        return {"n": 0, "p50": None, "p95": None, "p99": None}
+    return {"n": len(ms), **{f"p{q}": float(np.percentile(ms, q)) for q in (50, 95, 99)}}
 
 
 def server_request_count(url: str, headers: dict) -> int:
@@ -161,7 +176,7 @@ def run_load(url: str, info: dict, *, clients: int = 16, duration_s: float = 60.
     kinds = [k for k, w in MIX for _ in range(w)]
     report = LoadReport(clients, duration_s)
     before = server_request_count(url, auth)
-    report.rss_mb_start = server.rss_mb() if server else None
+    report.rss_mb_ready = server.rss_mb() if server else None
     lock, end = threading.Lock(), time.monotonic() + duration_s
 
     def client(index: int) -> None:
@@ -182,10 +197,9 @@ def run_load(url: str, info: dict, *, clients: int = 16, duration_s: float = 60.
     threads = [threading.Thread(target=client, args=(i,), name=f"load-{i}") for i in range(clients)]
     for t in threads:
         t.start()
-    while progress and any(t.is_alive() for t in threads):
-        left = max(0.0, end - time.monotonic())
-        print(f"\r  load: {left:4.0f} s left", end="", file=sys.stderr, flush=True)
-        time.sleep(1)
+    _sleep_until(end - duration_s * (1 - WARM_UP), progress, end)
+    report.rss_mb_start = server.rss_mb() if server else None
+    _sleep_until(end, progress, end)
     for t in threads:
         t.join(duration_s + timeout_s + 10)
     if progress:
@@ -200,47 +214,247 @@ def print_table(s: dict) -> None:
     print(f"\n{s['clients']} clients, {s['duration_s']:g} s: {s['requests']} requests "
           f"({s['rate_per_s']:.1f}/s), {s['answered_200']} answered 200, lost {s['lost']}, "
           f"server counted {s['server_counted']}, RSS {s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} MiB")
-    print(f"{'endpoint':<14}{'statuses':<28}{'p50 ms':>9}{'p99 ms':>9}")
+    print(f"{'endpoint':<14}{'statuses':<28}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}")
     rows = [*s["by_endpoint"].items(), ("all (200)", {"statuses": {}, **s["latency_ms_200"]})]
     for kind, r in rows:
         statuses = " ".join(f"{k}:{v}" for k, v in sorted(r["statuses"].items()))
-        p50, p99 = (f"{r[p]:.0f}" if r[p] is not None else "-" for p in ("p50", "p99"))
-        print(f"{kind:<14}{statuses:<28}{p50:>9}{p99:>9}")
+        p50, p95, p99 = (f"{r[p]:.0f}" if r[p] is not None else "-" for p in ("p50", "p95", "p99"))
+        print(f"{kind:<14}{statuses:<28}{p50:>9}{p95:>9}{p99:>9}")
     print("problems:", s["problems"][:10] or "none")
+
+
+# ---------------------------------------------------------------- a replica killed or stalled
+
+
+@dataclass
+class Answer:
+    kind: str  # "query" or "pubsub"
+    request_id: str
+    status: int | None  # None: no answer before its deadline + ANSWER_GRACE_S
+    seconds: float
+
+
+class _Robot:
+    """A robot on pub/sub: one request at a time, each awaited until its deadline + ANSWER_GRACE_S."""
+
+    def __init__(self, client: Client, robot_id: str):
+        self.client, self.robot_id = client, robot_id
+        self.answers: dict[str, int | None] = {}  # request id -> status (the client drops a second answer)
+        self.late = 0  # answers for a request given up on (counted lost)
+        self.cond = threading.Condition()
+        client.on_steer_result(robot_id, self._on_result)
+
+    def _on_result(self, result: dict | None, error: ServerError | None) -> None:
+        rid = result["request_id"] if error is None else error.problem.get("request_id")
+        with self.cond:
+            if rid in self.answers:
+                self.late += 1
+            self.answers[rid] = 200 if error is None else error.status
+            self.cond.notify_all()
+
+    def steer(self, body: dict, rid: str, deadline_ms: float) -> int | None:
+        self.client.publish_steer(self.robot_id, body["task"], body["observation"], body["plans"], k=body["k"],
+                                  request_id=rid, deadline_ms=deadline_ms)
+        with self.cond:
+            self.cond.wait_for(lambda: rid in self.answers, deadline_ms / 1000 + ANSWER_GRACE_S)
+            status = self.answers.get(rid)
+            if status is None:
+                self.answers[rid] = None  # an answer after this counts as late
+            return status
+
+
+def run_fault(bundle: Path, fault: str, *, clients: int, duration_s: float, settings: dict, log_dir: Path,
+              deadline_ms: float, attempt_s: float, progress: bool = False) -> dict:
+    """Two replicas; `fault` ("kill" or "stall") hits the first a third into the run."""
+    first = ServerProcess(bundle, server_id="load-a", zenoh=True, settings=settings, log_dir=log_dir)
+    second = ServerProcess(bundle, server_id="load-b", zenoh=True, zenoh_connect=(first.zenoh_endpoint,),
+                           settings=settings, log_dir=log_dir)
+    answers: list[Answer] = []
+    lock = threading.Lock()
+    robots: list[_Robot] = []
+    zclients: list[Client] = []
+    try:
+        for srv in (first, second):
+            srv.start()
+        for srv in (first, second):
+            srv.wait_ready(600)
+        body = {**request_bodies(httpx.get(f"{first.url}/info", timeout=30).json())["steer"], "k": 4}
+        endpoints = [first.zenoh_endpoint, second.zenoh_endpoint]
+        for _ in range(clients):
+            zclients.append(Client.zenoh(endpoints, timeout_s=attempt_s, retries=3, backoff_s=0.1,
+                                         multicast_scouting=False))
+        for c in zclients:
+            c.wait_for_servers(2, 30)
+        robots = [_Robot(c, f"bench-robot-{i}") for i, c in enumerate(zclients[clients // 2:])]
+        time.sleep(1.0)  # the result subscribers reach both replicas
+        rss_ready = second.rss_mb()
+        end = time.monotonic() + duration_s
+
+        def record(kind: str, rid: str, status: int | None, t0: float) -> None:
+            with lock:
+                answers.append(Answer(kind, rid, status, time.monotonic() - t0))
+            if status in (429, 503):
+                time.sleep(1.0)  # Retry-After, as a robot would
+
+        def query_loop(index: int, client: Client) -> None:
+            seq = 0
+            while time.monotonic() < end:
+                rid, t0 = f"q{index}-{seq}", time.monotonic()
+                seq += 1
+                try:
+                    client.steer(body["task"], body["observation"], body["plans"], k=body["k"],
+                                 deadline_ms=deadline_ms, request_id=rid)
+                    status = 200
+                except ServerError as e:
+                    status = e.status
+                except TransportError:
+                    status = None
+                record("query", rid, status, t0)
+
+        def robot_loop(index: int, robot: _Robot) -> None:
+            seq = 0
+            while time.monotonic() < end:
+                rid, t0 = f"r{index}-{seq}", time.monotonic()
+                seq += 1
+                record("pubsub", rid, robot.steer(body, rid, deadline_ms), t0)
+
+        threads = [threading.Thread(target=query_loop, args=(i, c)) for i, c in enumerate(zclients[:clients // 2])]
+        threads += [threading.Thread(target=robot_loop, args=(i, r)) for i, r in enumerate(robots)]
+        for t in threads:
+            t.start()
+        _sleep_until(end - duration_s * (1 - WARM_UP), progress, end)
+        rss_start = second.rss_mb()
+        _sleep_until(end - duration_s * 2 / 3, progress, end)
+        if fault == "kill":
+            first.kill()
+        else:
+            os.kill(first.proc.pid, signal.SIGSTOP)
+            try:
+                _sleep_until(end - duration_s / 3, progress, end)
+            finally:
+                os.kill(first.proc.pid, signal.SIGCONT)
+        for t in threads:
+            t.join(duration_s + deadline_ms / 1000 * 4 + 30)
+        rss_end = second.rss_mb()
+    finally:
+        for c in zclients:
+            c.close()
+        for srv in (first, second):
+            srv.stop()
+    ok = [a.seconds * 1000 for a in answers if a.status == 200]
+    statuses: dict[str, int] = {}
+    for a in answers:
+        statuses[str(a.status)] = statuses.get(str(a.status), 0) + 1
+    ids = [a.request_id for a in answers]
+    return {"fault": fault, "clients": clients, "duration_s": duration_s, "deadline_ms": deadline_ms,
+            "attempt_timeout_s": attempt_s, "requests": len(answers), "answered_200": len(ok), "statuses": statuses,
+            "lost": sum(a.status is None for a in answers),
+            "lost_ids": [f"{a.kind} {a.request_id}" for a in answers if a.status is None][:10],
+            # a second answer to one request on the wire (the client drops it), or an id logged twice
+            "duplicated": sum(c.counters["duplicates"] for c in zclients) + len(ids) - len(set(ids)),
+            "late": sum(r.late for r in robots),
+            "failovers": sum(c.counters["failovers"] for c in zclients),
+            "latency_ms_200": _percentiles(ok),
+            "by_kind": {kind: _percentiles([a.seconds * 1000 for a in answers if a.kind == kind and a.status == 200])
+                        for kind in ("query", "pubsub")},
+            "rss_mb_ready": rss_ready, "rss_mb_start": rss_start, "rss_mb_end": rss_end}
+
+
+def _sleep_until(when: float, progress: bool, end: float) -> None:
+    while (left := when - time.monotonic()) > 0:
+        if progress:
+            print(f"\r  load: {max(0.0, end - time.monotonic()):4.0f} s left", end="", file=sys.stderr, flush=True)
+        time.sleep(min(1.0, left))
+
+
+def print_fault_table(s: dict) -> None:
+    lat = s["latency_ms_200"]
+    print(f"\n{s['fault']}: {s['clients']} clients, {s['duration_s']:g} s: {s['requests']} requests, "
+          f"{s['answered_200']} answered 200, statuses {s['statuses']}, lost {s['lost']} (late {s['late']}), "
+          f"duplicated {s['duplicated']}, failovers "
+          f"{s['failovers']}, p50/p95/p99 {lat['p50'] or 0:.0f}/{lat['p95'] or 0:.0f}/{lat['p99'] or 0:.0f} ms, "
+          f"RSS {s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} MiB")
+
+
+# ---------------------------------------------------------------- the table of all runs
+
+
+def write_table(folder: Path = RESULTS) -> Path:
+    """bench/results/load.md from every load*.json there."""
+    head = ("| bundle | run | clients x s | requests | 200 | 429 | 504 | lost | duplicated | p50 / p95 / p99 ms "
+            "| RSS MiB after warm-up -> end | load average |\n|" + " --- |" * 12)
+    rows = []
+    for path in sorted(folder.glob("load*.json")):
+        s = json.loads(path.read_text())
+        statuses = s.get("statuses") or {k: sum(e["statuses"].get(k, 0) for e in s["by_endpoint"].values())
+                                         for k in ("429", "504")}
+        lat = s["latency_ms_200"]
+        dup = s.get("duplicated", sum("answered" in p and "times" in p for p in s.get("problems", [])))
+        p95 = f"{lat['p95']:.0f}" if lat.get("p95") is not None else "-"
+        rows.append(f"| {s['bundle']} | {s.get('fault', 'HTTP load')} | {s['clients']} x {s['duration_s']:g} | "
+                    f"{s['requests']} | {s['answered_200']} | {statuses.get('429', 0)} | {statuses.get('504', 0)} | "
+                    f"{s['lost']} | {dup} | {lat['p50']:.0f} / {p95} / {lat['p99']:.0f} | "
+                    f"{s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} "
+                    f"({(s['rss_mb_end'] / s['rss_mb_start'] - 1) * 100:+.0f}%) | {s.get('load_average', '-')} |")
+    out = folder / "load.md"
+    out.write_text("Load and fault runs (`python -m bench.load`; 2 shared CPU cores, see the load average)\n\n"
+                   + head + "\n" + "\n".join(rows) + "\n")
+    return out
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--bundle", type=Path, help="bundle directory (default: a tiny random bundle in a temp dir)")
+    p.add_argument("--fault", choices=("kill", "stall"), help="two zenoh replicas; kill or stall the first")
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--duration", type=float, default=60.0, help="seconds")
     p.add_argument("--queue-size", type=int, default=8, help="server queue (small, so that 429s happen)")
     p.add_argument("--max-batch", type=int, default=4)
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "load.json")
+    p.add_argument("--deadline-ms", type=float, default=30_000, help="fault runs: each request's deadline")
+    p.add_argument("--attempt-s", type=float, default=10.0, help="fault runs: a zenoh query attempt's timeout")
+    p.add_argument("--out", type=Path, help="JSON output (default: bench/results/load[_<bundle>][_<fault>].json)")
+    p.add_argument("--table", action="store_true", help="only write bench/results/load.md from the JSON files")
+    p.add_argument("--log-dir", type=Path, help="keep the servers' logs here (default: a temp dir)")
     args = p.parse_args()
+    if args.table:
+        print(f"wrote {write_table()}")
+        return 0
 
+    name = args.bundle.name if args.bundle else None
+    out = args.out or RESULTS / ("load" + "".join(f"_{x}" for x in (name, args.fault) if x) + ".json")
+    settings = {"queue_size": args.queue_size, "max_batch": args.max_batch}
+    if args.bundle is None:
+        settings["narration_tokens"] = 8  # the tiny bundle's LM is random: short narrations
     with tempfile.TemporaryDirectory(prefix="forewarn-load-") as tmp:
         bundle = args.bundle
         if bundle is None:
             from models.bundle import make_tiny_bundle
 
             bundle = make_tiny_bundle(Path(tmp) / "tiny")
-        server = ServerProcess(bundle, settings={"queue_size": args.queue_size, "max_batch": args.max_batch,
-                                                 "narration_tokens": 8}, log_dir=Path(tmp)).start()
-        try:
-            server.wait_ready()
-            info = httpx.get(f"{server.url}/info", timeout=10).json()
-            report = run_load(server.url, info, clients=args.clients, duration_s=args.duration, server=server,
-                              progress=True)
-        finally:
-            server.stop()
+        if args.fault:
+            summary = run_fault(bundle, args.fault, clients=args.clients, duration_s=args.duration,
+                                settings=settings, log_dir=args.log_dir or Path(tmp), deadline_ms=args.deadline_ms,
+                                attempt_s=args.attempt_s, progress=True)
+            ok = summary["lost"] == summary["duplicated"] == 0
+        else:
+            server = ServerProcess(bundle, settings=settings, log_dir=Path(tmp)).start()
+            try:
+                server.wait_ready(600)
+                info = httpx.get(f"{server.url}/info", timeout=10).json()
+                report = run_load(server.url, info, clients=args.clients, duration_s=args.duration, server=server,
+                                  progress=True)
+            finally:
+                server.stop()
+            summary = report.summary()
+            ok = not summary["problems"]
     summary = {"bundle": str(args.bundle or "tiny random"), "queue_size": args.queue_size,
-               "max_batch": args.max_batch, "cpus": os.cpu_count(), **report.summary()}
-    print_table(summary)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(summary, indent=2))
-    print(f"wrote {args.out}")
-    return 0 if not summary["problems"] else 1
+               "max_batch": args.max_batch, "cpus": os.cpu_count(),
+               "load_average": " ".join(f"{x:.1f}" for x in os.getloadavg()), **summary}
+    (print_fault_table if args.fault else print_table)(summary)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(summary, indent=2))
+    print(f"wrote {out}")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

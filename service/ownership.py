@@ -5,12 +5,18 @@ Every replica hears every request on P/robots/*/steer/request and every answer o
 the live replicas for the robot by rendezvous hashing over their liveliness tokens: the first owns the
 request; the one ranked r >= 1 answers it with a 504 if nobody has by its deadline + r x margin. So a
 robot gets an answer even from a fleet whose owner hangs without dropping its token (SIGSTOP, a stuck
-process), and a replica that answers in its owner's place does so only once the owner's time is up.
+engine), and a replica answers in its owner's place only once the owner's time is up. An owner that
+finds its answer later than deadline + margin / 2 drops it: its stand-in is about to answer.
 
-A replica that was answered for is suspected by the others: they rank it last until it announces itself
-again. The suspect learns it from the answers it hears (or from its own clock jumping: it was frozen),
-stops answering what it took before, and re-declares its token, which clears the suspicion everywhere.
-An owner that finds its answer later than deadline + margin / 2 drops it: its stand-in answers.
+An owner that was answered for is suspected for SUSPECT_S by every replica that hears that answer,
+itself included: all rank it last, so its robots' next requests go to the next replica, and it
+returns to its place when the time is up (or when its token appears anew: a restart).
+
+A replica that was frozen (its clock jumped by more than FREEZE_S between two ticks) trusts nothing it
+knew: the answers it would have heard may have been dropped while it was not reading, its sessions may
+have closed (zenoh's lease), and what waits in its sockets is old. It forgets what it was to stand in
+for, leaves the ranking, withdraws its token and declares it again after a quiet period as long as the
+freeze (at most FREEZE_QUIET_MAX_S), in which it reads its backlog and its peers reconnect.
 """
 
 from __future__ import annotations
@@ -26,6 +32,9 @@ from dataclasses import dataclass
 
 log = logging.getLogger("forewarn.ownership")
 TICK_S = 0.05  # how often the watcher looks at its clock and its timers
+FREEZE_S = 2.0  # a longer gap between two ticks: the process was frozen (shorter ones: a busy machine)
+FREEZE_QUIET_MAX_S = 5.0
+SUSPECT_S = 30.0
 
 
 @dataclass(eq=False)
@@ -38,17 +47,19 @@ class Pending:
     rank: int | None  # this replica's place in the ranking at arrival (0: owner); None: not ranked
     ahead: tuple[str, ...]  # the replicas ranked before this one at arrival
     deadline: float  # perf_counter time
-    epoch: int  # the owner's announcement it was accepted under
+    epoch: int  # how many freezes this replica had seen at arrival
     answered_by: str | None = None
 
 
 class Ownership:
     def __init__(self, server_id: str, margin_s: float, take_over: Callable[[Pending], None],
-                 rejoin: Callable[[], None]):
+                 rejoin: Callable[[float], None]):
+        """`take_over(p)` answers p in its owner's place; `rejoin(quiet_s)` withdraws our token and
+        declares it again (then calls announced()) after quiet_s."""
         self.server_id, self.margin = server_id, margin_s
         self._take_over, self._rejoin = take_over, rejoin
         self._live = {server_id}
-        self._suspects: set[str] = set()
+        self._suspects: dict[str, float] = {}  # server -> until (perf_counter time)
         self._pending: dict[str, Pending] = {}
         self._timers: list[tuple[float, int, Pending]] = []
         self._seq = itertools.count()
@@ -71,35 +82,44 @@ class Ownership:
 
     # ------------------------------------------------------------ membership
     def joined(self, server: str) -> None:
-        """A liveliness token appeared (a start, or a suspect announcing itself again)."""
+        """A liveliness token appeared (a start, or a frozen replica announcing itself again)."""
         with self._cond:
             self._live.add(server)
-            self._suspects.discard(server)
+            self._suspects.pop(server, None)
 
     def left(self, server: str) -> None:
         with self._cond:
             if server != self.server_id:
                 self._live.discard(server)
-                self._suspects.discard(server)
+                self._suspects.pop(server, None)
 
     def announced(self) -> None:
-        """Our token is declared again: the others rank us as before."""
+        """Our token is declared again: we take our place in the ranking."""
         with self._cond:
             self._rejoining = False
+            self._suspects.pop(self.server_id, None)
+
+    def _suspect(self, servers) -> None:
+        until = time.perf_counter() + SUSPECT_S
+        for server in servers:
+            if server not in self._suspects:
+                log.warning("%s did not answer in time: ranked last for %.0f s", server, SUSPECT_S)
+            self._suspects[server] = until
 
     def ranking(self, robot: str) -> list[str]:
-        """The replicas in the order in which they answer for `robot`: trusted ones by rendezvous hash,
-        then suspects; this replica not at all while it may be stale (rejoining, or frozen just now)."""
+        """The replicas in the order in which they answer for `robot`: by rendezvous hash, suspects
+        last; this replica not at all while it may be stale (frozen just now, not yet announced)."""
+        now = time.perf_counter()
         with self._cond:
-            me_stale = self._rejoining or time.perf_counter() - self._tick > self.margin
+            me_stale = self._rejoining or now - self._tick > FREEZE_S
             servers = [s for s in self._live if not (s == self.server_id and me_stale)]
-            suspects = self._suspects
+            suspects = {s for s, until in self._suspects.items() if until > now}
         score = {s: hashlib.sha256(f"{robot}/{s}".encode()).digest() for s in servers}
         return sorted(servers, key=lambda s: (s not in suspects, score[s]), reverse=True)
 
     # ------------------------------------------------------------ requests
     def track(self, request_id: str, robot: str, deadline: float) -> Pending:
-        """Note a request as it arrives; the answer says whether this replica owns it."""
+        """Note a request as it arrives; its rank says whether this replica owns it."""
         ranking = self.ranking(robot)
         rank = ranking.index(self.server_id) if self.server_id in ranking else None
         with self._cond:
@@ -113,40 +133,21 @@ class Ownership:
         return p
 
     def may_answer(self, p: Pending) -> bool:
-        """Whether the owner still answers `p`: nobody did, we were not suspected since, and the
-        stand-ins are not yet due."""
+        """Whether the owner still answers `p`: nobody did, it was not frozen since, and the stand-ins
+        are not yet due."""
         with self._cond:
             return (p.answered_by is None and p.epoch == self._epoch
                     and time.perf_counter() <= p.deadline + self.margin / 2)
 
     def answered(self, request_id: str, server: str) -> None:
-        """An answer was heard (our own included)."""
+        """An answer was heard (our own included); one from a stand-in makes the owner a suspect."""
         with self._cond:
             p = self._pending.pop(request_id, None)
             if p is None:
                 return
             p.answered_by = server
-            if server == p.owner:
-                return
-            if p.owner != self.server_id:
-                self._suspects.add(p.owner)  # a stand-in answered: the owner did not
-                return
-        log.warning("request %s of robot %s was answered by %s in our place: announcing again", request_id,
-                    p.robot, server)
-        self._start_rejoin()
-
-    def _start_rejoin(self) -> None:
-        with self._cond:
-            if not self._mark_rejoining():
-                return
-        self._rejoin()
-
-    def _mark_rejoining(self) -> bool:
-        """Stop owning (under the lock): what we accepted so far is left to the stand-ins."""
-        if self._rejoining:
-            return False
-        self._rejoining, self._epoch = True, self._epoch + 1
-        return True
+            if server != p.owner:
+                self._suspect([p.owner])
 
     # ------------------------------------------------------------ the watcher
     def _watch(self) -> None:
@@ -157,21 +158,24 @@ class Ownership:
                     return
                 now = time.perf_counter()
                 gap = now - self._tick
-                rejoin = gap > self.margin and self._mark_rejoining()  # before the tick moves on
+                frozen = gap > FREEZE_S and not self._rejoining
+                if frozen:  # before the tick moves on, so that ranking() never trusts a stale view
+                    self._rejoining, self._epoch = True, self._epoch + 1
+                    self._pending.clear()
+                    self._timers.clear()
                 self._tick = now
                 while self._timers and self._timers[0][0] <= now:
                     p = heapq.heappop(self._timers)[2]
                     if self._pending.get(p.request_id) is p:
                         del self._pending[p.request_id]
                         if p.rank:  # a stand-in whose turn came: the replicas before it did not answer
+                            self._suspect(p.ahead)
                             due.append(p)
                 wait = min(TICK_S, self._timers[0][0] - now) if self._timers else TICK_S
-            if rejoin:
+            if frozen:
                 log.warning("this process was frozen for %.1f s: announcing again", gap)
-                self._rejoin()
+                self._rejoin(min(gap, FREEZE_QUIET_MAX_S) + self.margin)
             for p in due:
-                with self._cond:
-                    self._suspects.update(p.ahead)
                 self._take_over(p)
             with self._cond:
                 if not self._stop:

@@ -196,14 +196,14 @@ class ZenohBridge:
         if token is not None:
             token.undeclare()
 
-    def _rejoin(self) -> None:
+    def _rejoin(self, quiet_s: float) -> None:
         """We may be stale (frozen, or answered for): leave the fleet at once, so that nobody counts on
-        us; hear out the backlog of what arrived meanwhile for one margin; then announce again. Not
-        from inside a zenoh callback, which must not undeclare."""
+        us; hear out the backlog of what arrived meanwhile for quiet_s; then announce again. Not from
+        inside a zenoh callback, which must not undeclare."""
 
         def run() -> None:
             self._withdraw()
-            if not self._stop.wait(self.settings.takeover_margin_s):
+            if not self._stop.wait(quiet_s):
                 self._announce()
 
         if not self._stop.is_set():

@@ -104,3 +104,68 @@ def test_the_client_package_does_not_import_torch():
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+
+
+# ---------------------------------------------------------------- deadlines and pub/sub duplicates over zenoh
+
+
+@pytest.fixture
+def hung_replica(free_port):
+    """A zenoh peer that poses as replica "hung-1": a liveliness token and a steer queryable that never
+    replies (what a client sees of a replica that is alive but stuck)."""
+    import zenoh
+    from forewarn_client.client import zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False))
+    held = []  # queries held unanswered; dropping one would tell the client that no reply comes
+    entities = [session.liveliness().declare_token("forewarn/servers/hung-1"),
+                session.declare_queryable("forewarn/hung-1/steer", held.append, complete=True)]
+    yield endpoint
+    held.clear()
+    for entity in entities:
+        entity.undeclare()
+    session.close()
+
+
+def test_a_body_deadline_bounds_every_attempt_and_the_whole_call(hung_replica, rng, make):
+    """Against a replica that never answers, a 1.5 s deadline ends the call within the deadline + the
+    grace for the server's 504, however long the attempt timeout and however many retries."""
+    from forewarn_client.client import DEADLINE_GRACE_S
+
+    body = make.steer(rng, n=4)
+    with Client.zenoh([hung_replica], timeout_s=30, retries=5, multicast_scouting=False) as client:
+        assert client.wait_for_servers(1, 10) == ["hung-1"]
+        t0 = time.monotonic()
+        with pytest.raises(TransportError, match="deadline of 1500 ms"):
+            client.steer(body["task"], body["observation"], body["plans"], deadline_ms=1500)
+        assert time.monotonic() - t0 <= 1.5 + DEADLINE_GRACE_S + 0.5
+
+
+def test_a_second_result_for_one_request_is_dropped_and_counted(free_port):
+    """Two replicas answering one pub/sub request (a stand-in beside a late owner): the robot's callback
+    runs once per request id; the second answer is counted in counters["duplicates"]."""
+    import zenoh
+    from forewarn_client.client import result_attachment, zenoh_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    publisher = zenoh.open(zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False))
+    got = []
+    try:
+        with Client.zenoh([endpoint], multicast_scouting=False) as robot:
+            robot.on_steer_result("arm-dup", lambda result, error: got.append(result or error.status))
+            time.sleep(0.5)
+            key = "forewarn/robots/arm-dup/steer/result"
+            for server_id in ("replica-x", "replica-y"):
+                publisher.put(key, codec.encode_msgpack({"request_id": "dup.1"}),
+                              encoding=zenoh.Encoding(codec.MSGPACK), attachment=result_attachment("dup.1", server_id))
+            publisher.put(key, codec.encode_json({"request_id": "dup.2"}), encoding=zenoh.Encoding(codec.JSON),
+                          attachment=result_attachment("dup.2", "replica-x"))
+            end = time.monotonic() + 5
+            while len(got) < 2 and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            assert got == [{"request_id": "dup.1"}, {"request_id": "dup.2"}]  # JSON results decoded too
+            assert robot.counters["duplicates"] == 1
+    finally:
+        publisher.close()
