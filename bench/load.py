@@ -322,6 +322,7 @@ def run_fault(bundle: Path, fault: str, *, clients: int, duration_s: float, sett
         threads += [threading.Thread(target=robot_loop, args=(i, r)) for i, r in enumerate(robots)]
         for t in threads:
             t.start()
+        series = _rss_series(second, end)
         _sleep_until(end - duration_s * (1 - WARM_UP), progress, end)
         rss_start = second.rss_mb()
         _sleep_until(end - duration_s * 2 / 3, progress, end)
@@ -357,7 +358,21 @@ def run_fault(bundle: Path, fault: str, *, clients: int, duration_s: float, sett
             "latency_ms_200": _percentiles(ok),
             "by_kind": {kind: _percentiles([a.seconds * 1000 for a in answers if a.kind == kind and a.status == 200])
                         for kind in ("query", "pubsub")},
-            "rss_mb_ready": rss_ready, "rss_mb_start": rss_start, "rss_mb_end": rss_end}
+            "rss_mb_ready": rss_ready, "rss_mb_start": rss_start, "rss_mb_end": rss_end,
+            "rss_mb_every_5s": [round(x) for x in series]}
+
+
+def _rss_series(server: ServerProcess, end: float, every_s: float = 5.0) -> list[float]:
+    """The server's RSS every `every_s` until `end`, sampled by a thread into the list returned."""
+    series: list[float] = []
+
+    def sample() -> None:
+        while time.monotonic() < end and server.proc.poll() is None:
+            series.append(server.rss_mb())
+            time.sleep(every_s)
+
+    threading.Thread(target=sample, name="rss", daemon=True).start()
+    return series
 
 
 def _sleep_until(when: float, progress: bool, end: float) -> None:

@@ -27,6 +27,7 @@ import itertools
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -35,6 +36,8 @@ TICK_S = 0.05  # how often the watcher looks at its clock and its timers
 FREEZE_S = 2.0  # a longer gap between two ticks: the process was frozen (shorter ones: a busy machine)
 FREEZE_QUIET_MAX_S = 5.0
 SUSPECT_S = 30.0
+# another replica's answer heard before its request (a fast owner, a busy stand-in): kept this long for it
+EARLY_S, EARLY_ANSWERS = 10.0, 4096
 
 
 @dataclass(eq=False)
@@ -61,6 +64,7 @@ class Ownership:
         self._live = {server_id}
         self._suspects: dict[str, float] = {}  # server -> until (perf_counter time)
         self._pending: dict[str, Pending] = {}
+        self._early: OrderedDict[str, tuple[str, float]] = OrderedDict()  # request id -> (who, when)
         self._timers: list[tuple[float, int, Pending]] = []
         self._seq = itertools.count()
         self._cond = threading.Condition()
@@ -123,8 +127,12 @@ class Ownership:
         ranking = self.ranking(robot)
         rank = ranking.index(self.server_id) if self.server_id in ranking else None
         with self._cond:
+            early = self._early.pop(request_id, None)
+            answered_by = early[0] if early and time.perf_counter() - early[1] < EARLY_S else None
             p = Pending(request_id, robot, ranking[0] if ranking else "", rank, tuple(ranking[:rank or 0]),
-                        deadline, self._epoch)
+                        deadline, self._epoch, answered_by)
+            if answered_by is not None:
+                return p
             self._pending[request_id] = p
             # the owner's entry is only forgotten; a stand-in's fires its takeover; unranked: forgotten last
             when = deadline + self.margin * (max(rank, 1) if rank is not None else len(ranking) + 1)
@@ -144,6 +152,10 @@ class Ownership:
         with self._cond:
             p = self._pending.pop(request_id, None)
             if p is None:
+                if server != self.server_id:  # its request may still be on its way to us
+                    self._early[request_id] = (server, time.perf_counter())
+                    if len(self._early) > EARLY_ANSWERS:
+                        self._early.popitem(last=False)
                 return
             p.answered_by = server
             if server != p.owner:

@@ -315,8 +315,8 @@ class ZenohBridge:
         media = payload_media(sample.encoding, payload)
         rid, deadline_ms = self._tracking(key, payload, media)
         pending = self.ownership.track(rid, robot, received + deadline_ms / 1000)
-        if pending.rank != 0:
-            return  # another replica owns it; ownership answers for it if it stays silent
+        if pending.rank != 0 or pending.answered_by is not None:
+            return  # another replica owns it (ownership answers for it if it stays silent), or answered it
         result_key = f"{self.prefix}/robots/{robot}/steer/result"
         try:
             job = self._job("steer", payload, media, sample.attachment, received, default_id=rid)
