@@ -394,10 +394,19 @@ def print_fault_table(s: dict) -> None:
 # ---------------------------------------------------------------- the table of all runs
 
 
+def _last_half(s: dict) -> str:
+    """RSS growth over the second half of a fault run (after the survivor took the other's load)."""
+    series = s.get("rss_mb_every_5s") or []
+    if len(series) < 4:
+        return "-"
+    mid, end = series[len(series) // 2], series[-1]
+    return f"{mid} -> {end} ({(end / mid - 1) * 100:+.1f}%)"
+
+
 def write_table(folder: Path = RESULTS) -> Path:
     """bench/results/load.md from every load*.json there."""
     head = ("| bundle | run | clients x s | requests | 200 | 429 | 504 | lost | duplicated | p50 / p95 / p99 ms "
-            "| RSS MiB after warm-up -> end | load average |\n|" + " --- |" * 12)
+            "| RSS MiB after warm-up -> end | RSS, last half of the run | load average |\n|" + " --- |" * 13)
     rows = []
     for path in sorted(folder.glob("load*.json")):
         s = json.loads(path.read_text())
@@ -410,7 +419,8 @@ def write_table(folder: Path = RESULTS) -> Path:
                     f"{s['requests']} | {s['answered_200']} | {statuses.get('429', 0)} | {statuses.get('504', 0)} | "
                     f"{s['lost']} | {dup} | {lat['p50']:.0f} / {p95} / {lat['p99']:.0f} | "
                     f"{s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} "
-                    f"({(s['rss_mb_end'] / s['rss_mb_start'] - 1) * 100:+.0f}%) | {s.get('load_average', '-')} |")
+                    f"({(s['rss_mb_end'] / s['rss_mb_start'] - 1) * 100:+.0f}%) | {_last_half(s)} | "
+                    f"{s.get('load_average', '-')} |")
     out = folder / "load.md"
     out.write_text("Load and fault runs (`python -m bench.load`; 2 shared CPU cores, see the load average)\n\n"
                    + head + "\n" + "\n".join(rows) + "\n")
