@@ -18,6 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
 from bench.harness import load_bundle
 
 RESULTS = Path(__file__).parent / "results"
@@ -89,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="closed-loop trial seed (the same in every scene)")
     p.add_argument("--workers", type=int, default=1, help="simulator processes generating the datasets")
     p.add_argument("--only", nargs="+", help="these variations only (names as in VARIATIONS)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: two tasks can share 2 cores)")
     p.add_argument("--out", type=Path, help="JSON result (default bench/results/scene_shift_<task>.json)")
     args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
 
     spec = next(s for s in shipped_specs(args.task) if s.split == "training")
     bundle = load_bundle(args.bundle)
