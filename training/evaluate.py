@@ -16,7 +16,7 @@ import torch
 
 from models.options import DEFAULT_K
 from models.verifiers.local import LocalVerifier
-from training.eval_narration import EPISODE_SETS, narration_report, run_narration  # noqa: F401 (narration_report: API)
+from training.eval_narration import EPISODE_SETS, run_narration
 
 # ------------------------------------------------------------------------------------- choice / judge
 
