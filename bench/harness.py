@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,6 +62,28 @@ def _die_with_parent() -> None:
         import ctypes
 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def multimodal_request(info: dict, n: int, seed: int, task: str, k: int | None = None) -> dict:
+    """A /steer body: N plans drawn around 6 smooth behaviour modes inside the action range, as a
+    multimodal policy would sample them, plus a random observation of the right shapes."""
+    from models.options import DEFAULT_K
+
+    rng = np.random.default_rng(seed)
+    obs, act = info["observation"], info["action"]
+    norm = act.get("normalization") or {"low": [-1.0] * act["dim"], "high": [1.0] * act["dim"]}
+    low, high = np.asarray(norm["low"]), np.asarray(norm["high"])
+    t = np.linspace(0, 1, act["horizon"])[:, None]
+    starts, ends = rng.uniform(0.3, 0.7, (6, act["dim"])), rng.uniform(0.1, 0.9, (6, act["dim"]))
+    plans = []
+    for i in range(n):
+        m = i % 6
+        tt = np.clip(t + rng.uniform(-0.05, 0.05), 0, 1)
+        unit = starts[m] + (ends[m] - starts[m]) * tt + 0.05 * np.sin((m + 1) * np.pi * tt)
+        plans.append(low + (high - low) * np.clip(unit + rng.normal(0, 0.01, unit.shape), 0, 1))
+    images = {c: rng.integers(0, 256, obs["image_shape"], dtype=np.uint8) for c in obs["cameras"]}
+    return {"task": task, "plans": np.asarray(plans, np.float32), "k": k or DEFAULT_K,
+            "observation": {"images": images, "proprio": rng.uniform(-0.5, 0.5, obs["proprio_dim"]).astype(np.float32)}}
 
 
 class ServerProcess:

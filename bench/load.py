@@ -11,11 +11,16 @@ steer through zenoh queries (following the liveliness tokens, failing over), hal
 or stopped (SIGSTOP) for a third of the run and then continued. Every request must be answered (a
 result or a problem) before its deadline + 1 s, and no request answered twice.
 
-Both report p50/p95/p99, the (surviving) server's RSS at start and end and the load average, print a
+With --capacity C,C,...: steer alone (N plans -> K) on one replica with the service's default
+settings, C robots in a closed loop at each level: decisions/s, latency, batch size (the capacity
+table of docs/deployment.md).
+
+The load and fault runs report p50/p95/p99, the (surviving) server's RSS at start and end and the load average, print a
 table and write JSON (bench/results/load[_<bundle>][_<fault>].json); --table writes load.md from them.
 
     python -m bench.load                              # 16 clients, 60 s, a tiny random bundle
     python -m bench.load --bundle bundles/cup --fault stall
+    python -m bench.load --bundle bundles/cup --capacity 1,4,16 --duration 60
     python -m bench.load --table
 """
 
@@ -37,7 +42,7 @@ import httpx
 import numpy as np
 from forewarn_client import Client, ServerError, TransportError, codec
 
-from bench.harness import REPO, ServerProcess
+from bench.harness import REPO, ServerProcess, multimodal_request
 
 ANSWERS = (200, 429, 503, 504)  # the only statuses a well-formed request may get under load (504: its deadline)
 RESULTS = REPO / "bench" / "results"
@@ -74,6 +79,7 @@ class Outcome:
     seconds: float
     echoed: str | None = None  # X-Request-Id of the answer
     body_id: str | None = None  # request_id inside a 200 model answer
+    batch: int | None = None  # requests in the engine batch that answered a 200 /steer
     retry_after: str | None = None
     error: str = ""
 
@@ -87,6 +93,7 @@ class LoadReport:
     rss_mb_ready: float | None = None  # before the first request
     rss_mb_start: float | None = None  # after the warm-up
     rss_mb_end: float | None = None
+    wall_s: float | None = None  # from the first request sent to the last answer received
 
     def problems(self) -> list[str]:
         """Every broken promise: no answer, a status outside 200/429/503, a 429/503 without
@@ -157,23 +164,24 @@ def _one(http: httpx.Client, kind: str, encoding: str, rid: str, payloads: dict)
     out = Outcome(kind, encoding, rid, r.status_code, time.perf_counter() - t0, r.headers.get("x-request-id"),
                   retry_after=r.headers.get("retry-after"))
     if r.status_code == 200 and kind not in ("info", "healthz"):
-        out.body_id = codec.decode(r.content, r.headers.get("content-type")).get("request_id")
+        doc = codec.decode(r.content, r.headers.get("content-type"))
+        out.body_id, out.batch = doc.get("request_id"), (doc.get("batch") or {}).get("size")
     elif r.status_code >= 400:
         out.error = r.text[:200]
     return out
 
 
 def run_load(url: str, info: dict, *, clients: int = 16, duration_s: float = 60.0, api_key: str | None = None,
-             timeout_s: float = 60.0, server: ServerProcess | None = None, seed: int = 0,
-             progress: bool = False) -> LoadReport:
-    """`clients` threads, each with its own keep-alive connection, send the MIX for `duration_s`,
-    alternating JSON and msgpack; 429/503 are answers too, after which a client waits Retry-After
-    (at most 1 s) as a robot would."""
+             timeout_s: float = 60.0, server: ServerProcess | None = None, seed: int = 0, mix=MIX,
+             bodies: dict[str, dict] | None = None, progress: bool = False) -> LoadReport:
+    """`clients` threads, each with its own keep-alive connection, send the `mix` (endpoint, weight)
+    for `duration_s`, alternating JSON and msgpack; 429/503 are answers too, after which a client
+    waits Retry-After (at most 1 s) as a robot would. `bodies` replaces request_bodies' bodies."""
     auth = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-    bodies = request_bodies(info, seed)
+    bodies = {**request_bodies(info, seed), **(bodies or {})}
     payloads = {"json": {k: codec.encode_json(b) for k, b in bodies.items()},
                 "msgpack": {k: codec.encode_msgpack(b) for k, b in bodies.items()}}
-    kinds = [k for k, w in MIX for _ in range(w)]
+    kinds = [k for k, w in mix for _ in range(w)]
     report = LoadReport(clients, duration_s)
     before = server_request_count(url, auth)
     report.rss_mb_ready = server.rss_mb() if server else None
@@ -195,6 +203,7 @@ def run_load(url: str, info: dict, *, clients: int = 16, duration_s: float = 60.
             report.outcomes += mine
 
     threads = [threading.Thread(target=client, args=(i,), name=f"load-{i}") for i in range(clients)]
+    t0 = time.monotonic()
     for t in threads:
         t.start()
     _sleep_until(end - duration_s * (1 - WARM_UP), progress, end)
@@ -202,6 +211,7 @@ def run_load(url: str, info: dict, *, clients: int = 16, duration_s: float = 60.
     _sleep_until(end, progress, end)
     for t in threads:
         t.join(duration_s + timeout_s + 10)
+    report.wall_s = time.monotonic() - t0
     if progress:
         print(file=sys.stderr)
     time.sleep(0.3)  # the server counts a request just after its last byte went out
@@ -391,6 +401,53 @@ def print_fault_table(s: dict) -> None:
           f"RSS {s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} MiB")
 
 
+# ---------------------------------------------------------------- capacity: steer alone, at rising concurrency
+
+
+CAPACITY_TASK = "pick up the cup by its handle and keep it upright"
+
+
+def run_capacity(bundle: Path, levels: list[int], *, duration_s: float, threads: int, n_plans: int, log_dir: Path,
+                 settings: dict | None = None, progress: bool = False) -> dict:
+    """One replica as deployed (the service's default queue and batching, `threads` torch threads,
+    `settings` on top); at each level, that many robots steer in a closed loop (each asks again as
+    soon as it has its answer) for `duration_s`, with N plans -> the default K."""
+    server = ServerProcess(bundle, settings={"torch_threads": threads, **(settings or {})}, log_dir=log_dir)
+    t0 = time.monotonic()
+    server.start()
+    try:
+        server.wait_ready(600)
+        cold_start_s = time.monotonic() - t0
+        info = httpx.get(f"{server.url}/info", timeout=30).json()
+        body = multimodal_request(info, n_plans, 0, CAPACITY_TASK)
+        rows = []
+        for clients in levels:
+            if progress:
+                print(f"  {clients} robots at once", file=sys.stderr)
+            report = run_load(server.url, info, clients=clients, duration_s=duration_s, server=server,
+                              mix=(("steer", 1),), bodies={"steer": body}, timeout_s=120, progress=progress)
+            s = report.summary()
+            ok = [o for o in report.outcomes if o.status == 200]
+            rows.append({"clients": clients, "decisions": len(ok), "wall_s": report.wall_s,
+                         "decisions_per_s": len(ok) / report.wall_s, "statuses": s["by_endpoint"]["steer"]["statuses"],
+                         "latency_ms": s["latency_ms_200"], "mean_batch": float(np.mean([o.batch for o in ok])),
+                         "problems": s["problems"], "rss_mb_end": report.rss_mb_end})
+    finally:
+        server.stop()
+    return {"bundle": str(bundle), "n_plans": n_plans, "k": body["k"], "torch_threads": threads,
+            "duration_s": duration_s, "cold_start_s": cold_start_s, "levels": rows}
+
+
+def print_capacity_table(s: dict) -> None:
+    print(f"\ncapacity of one replica, {s['bundle']}, N={s['n_plans']} -> K={s['k']}, {s['torch_threads']} threads, "
+          f"{s['duration_s']:g} s per row, started in {s['cold_start_s']:.1f} s")
+    print(f"{'robots':>7}{'decisions/s':>13}{'p50 s':>8}{'p95 s':>8}{'mean batch':>12}  statuses")
+    for r in s["levels"]:
+        lat = r["latency_ms"]
+        print(f"{r['clients']:>7}{r['decisions_per_s']:>13.2f}{lat['p50'] / 1000:>8.2f}{lat['p95'] / 1000:>8.2f}"
+              f"{r['mean_batch']:>12.1f}  {r['statuses']}")
+
+
 # ---------------------------------------------------------------- the table of all runs
 
 
@@ -431,6 +488,10 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--bundle", type=Path, help="bundle directory (default: a tiny random bundle in a temp dir)")
     p.add_argument("--fault", choices=("kill", "stall"), help="two zenoh replicas; kill or stall the first")
+    p.add_argument("--capacity", metavar="C,C,...", help="steer alone on one replica with default settings, "
+                   "at each of these concurrencies for --duration s (writes bench/results/capacity[_<bundle>].json)")
+    p.add_argument("--plans", type=int, default=100, help="--capacity: plans per decision")
+    p.add_argument("--threads", type=int, default=os.cpu_count(), help="--capacity: the replica's torch threads")
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--duration", type=float, default=60.0, help="seconds")
     p.add_argument("--queue-size", type=int, default=8, help="server queue (small, so that 429s happen)")
@@ -446,6 +507,19 @@ def main() -> int:
         return 0
 
     name = args.bundle.name if args.bundle else None
+    if args.capacity:
+        if args.bundle is None:
+            p.error("--capacity measures a real bundle: give --bundle")
+        with tempfile.TemporaryDirectory(prefix="forewarn-capacity-") as tmp:
+            summary = run_capacity(args.bundle, [int(c) for c in args.capacity.split(",")], duration_s=args.duration,
+                                   threads=args.threads, n_plans=args.plans, log_dir=args.log_dir or Path(tmp),
+                                   progress=True)
+        summary = {**summary, "cpus": os.cpu_count(), "load_average": " ".join(f"{x:.1f}" for x in os.getloadavg())}
+        print_capacity_table(summary)
+        out = args.out or RESULTS / f"capacity_{name}.json"
+        out.write_text(json.dumps(summary, indent=2))
+        print(f"wrote {out}")
+        return 0 if not any(r["problems"] for r in summary["levels"]) else 1
     out = args.out or RESULTS / ("load" + "".join(f"_{x}" for x in (name, args.fault) if x) + ".json")
     settings = {"queue_size": args.queue_size, "max_batch": args.max_batch}
     if args.bundle is None:

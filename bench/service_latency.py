@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from forewarn_client import Client  # noqa: E402
 
-from bench.harness import REPO, ServerProcess, load_bundle  # noqa: E402
+from bench.harness import REPO, ServerProcess, load_bundle, multimodal_request  # noqa: E402
 from models.aggregate import aggregate_plans, standardize  # noqa: E402
 from models.backbone import serving_dtype  # noqa: E402
 from models.lm_runtime import RuntimeMemory  # noqa: E402
@@ -95,29 +95,6 @@ def pick_bundle(args) -> tuple[Path, str]:
     if (REPO / "bundles" / "cup" / "bundle.json").is_file():
         return REPO / "bundles" / "cup", "default bundle"
     return timing_bundle(REPO / "cache" / "bench-timing-bundle"), "untrained SmolLM2-135M (bundles/cup not found)"
-
-
-# ---------------------------------------------------------------- requests
-
-
-def multimodal_request(info: dict, n: int, seed: int, task: str) -> dict:
-    """N plans drawn around 6 smooth behaviour modes inside the action range, as a multimodal policy
-    would sample them, plus a random observation of the right shapes."""
-    rng = np.random.default_rng(seed)
-    obs, act = info["observation"], info["action"]
-    norm = act.get("normalization") or {"low": [-1.0] * act["dim"], "high": [1.0] * act["dim"]}
-    low, high = np.asarray(norm["low"]), np.asarray(norm["high"])
-    t = np.linspace(0, 1, act["horizon"])[:, None]
-    starts, ends = rng.uniform(0.3, 0.7, (6, act["dim"])), rng.uniform(0.1, 0.9, (6, act["dim"]))
-    plans = []
-    for i in range(n):
-        m = i % 6
-        tt = np.clip(t + rng.uniform(-0.05, 0.05), 0, 1)
-        unit = starts[m] + (ends[m] - starts[m]) * tt + 0.05 * np.sin((m + 1) * np.pi * tt)
-        plans.append(low + (high - low) * np.clip(unit + rng.normal(0, 0.01, unit.shape), 0, 1))
-    images = {c: rng.integers(0, 256, obs["image_shape"], dtype=np.uint8) for c in obs["cameras"]}
-    return {"task": task, "plans": np.asarray(plans, np.float32), "k": DEFAULT_K,
-            "observation": {"images": images, "proprio": rng.uniform(-0.5, 0.5, obs["proprio_dim"]).astype(np.float32)}}
 
 
 # ---------------------------------------------------------------- the server

@@ -1,6 +1,6 @@
 """docs/deployment.md stays true to the code: its YAML and Python parse, every FOREWARN_* variable it
 names is a real setting, the Kubernetes section names files and overlays that exist, its bundle volume
-patch renders into a valid Deployment, its capacity table is bench/results' numbers, and the TLS compose
+patch renders into a valid Deployment, its capacity table is `bench/load.py --capacity`'s numbers, and the TLS compose
 override matches the ports of docker/zenoh/router-tls.json5."""
 
 from __future__ import annotations
@@ -69,18 +69,24 @@ def test_kubernetes_bundle_volume_patch_serves_the_bundle_from_the_volume():
     assert Path(env["FOREWARN_BUNDLE"]).is_relative_to(mount["mountPath"]) and mount["readOnly"]
 
 
-def test_kubernetes_capacity_table_is_the_measured_throughput():
-    """Each row: bench/service_latency.py's throughput run, and robots = decisions/s x T where p95 <= T."""
-    measured = json.loads((REPO / "bench/results/service-cup-narrator.json").read_text())
+def test_kubernetes_capacity_table_is_bench_load_capacity_run():
+    """Each row: a level of `bench/load.py --capacity`, and robots = decisions/s x T where p95 <= T."""
+    measured = json.loads((REPO / "bench/results/capacity_cup.json").read_text())
+    section = kubernetes_section()
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
-            for line in kubernetes_section().splitlines() if re.match(r"\| \d+ \|", line)}
-    assert set(rows) == {str(t["concurrency"]) for t in measured["throughput"]}
-    for t in measured["throughput"]:
-        rate, p50, p95 = t["throughput_per_s"], t["latency_ms"]["median"] / 1000, t["latency_ms"]["p95"] / 1000
+            for line in section.splitlines() if re.match(r"\| \d+ \|", line)}
+    assert set(rows) == {str(level["clients"]) for level in measured["levels"]}
+    for level in measured["levels"]:
+        assert level["problems"] == [] and set(level["statuses"]) == {"200"}
+        rate, lat = level["decisions_per_s"], level["latency_ms"]
+        p50, p95 = lat["p50"] / 1000, lat["p95"] / 1000
         robots = " / ".join(str(math.floor(rate * period)) if p95 <= period else "-" for period in (1, 2, 5))
-        assert rows[str(t["concurrency"])] == [f"{rate:.2f}", f"{p50:.2f} / {p95:.2f}", f"{t['mean_batch_size']:.1f}",
+        assert rows[str(level["clients"])] == [f"{rate:.2f}", f"{p50:.2f} / {p95:.2f}", f"{level['mean_batch']:.1f}",
                                                robots]
-    assert f"in {measured['cold_start_s']:.1f} s" in kubernetes_section()
+    levels = ",".join(str(level["clients"]) for level in measured["levels"])
+    assert f"python -m bench.load --bundle {measured['bundle']} --capacity {levels} --duration " \
+           f"{measured['duration_s']:g}" in section
+    assert f"in {measured['cold_start_s']:.1f} s" in section
 
 
 def test_tls_compose_override_matches_the_secure_router_config():
