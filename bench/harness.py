@@ -152,10 +152,20 @@ class ServerProcess:
                 self.kill()
         return self.proc.returncode
 
-    def rss_mb(self) -> float:
+    def memory_mb(self) -> tuple[float, float]:
+        """(own, zenoh shared memory) resident MiB of the server. Each zenoh peer on this host sends its
+        payloads through a 16 MiB segment of its own (/dev/shm/*.zenoh), which the server maps when it
+        first hears from that peer: those pages grow with the number of loopback clients that reached
+        this replica (a failover brings the other replica's), not with what the server allocated."""
         import psutil
 
-        return psutil.Process(self.proc.pid).memory_info().rss / 2**20
+        proc = psutil.Process(self.proc.pid)
+        shm = sum(m.rss for m in proc.memory_maps() if m.path.startswith("/dev/shm/") and m.path.endswith(".zenoh"))
+        return (proc.memory_info().rss - shm) / 2**20, shm / 2**20
+
+    def rss_mb(self) -> float:
+        """The server's own resident memory (memory_mb()[0])."""
+        return self.memory_mb()[0]
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""

@@ -15,8 +15,10 @@ With --capacity C,C,...: steer alone (N plans -> K) on one replica with the serv
 settings, C robots in a closed loop at each level: decisions/s, latency, batch size (the capacity
 table of docs/deployment.md).
 
-The load and fault runs report p50/p95/p99, the (surviving) server's RSS at start and end and the load average, print a
-table and write JSON (bench/results/load[_<bundle>][_<fault>].json); --table writes load.md from them.
+The load and fault runs report p50/p95/p99, the (surviving) server's own RSS (less the zenoh
+shared-memory segments of its loopback peers, see ServerProcess.memory_mb) at start and end and the
+load average, print a table and write JSON (bench/results/load[_<bundle>][_<fault>].json); --table
+writes load.md from them.
 
     python -m bench.load                              # 16 clients, 60 s, a tiny random bundle
     python -m bench.load --bundle bundles/cup --fault stall
@@ -346,7 +348,7 @@ def run_fault(bundle: Path, fault: str, *, clients: int, duration_s: float, sett
                 os.kill(first.proc.pid, signal.SIGCONT)
         for t in threads:
             t.join(duration_s + deadline_ms / 1000 * 4 + 30)
-        rss_end = second.rss_mb()
+        rss_end, shm_end = second.memory_mb()
     finally:
         for c in zclients:
             c.close()
@@ -369,11 +371,11 @@ def run_fault(bundle: Path, fault: str, *, clients: int, duration_s: float, sett
             "by_kind": {kind: _percentiles([a.seconds * 1000 for a in answers if a.kind == kind and a.status == 200])
                         for kind in ("query", "pubsub")},
             "rss_mb_ready": rss_ready, "rss_mb_start": rss_start, "rss_mb_end": rss_end,
-            "rss_mb_every_5s": [round(x) for x in series]}
+            "rss_mb_every_5s": [round(x) for x in series], "zenoh_shm_mb_end": shm_end}
 
 
 def _rss_series(server: ServerProcess, end: float, every_s: float = 5.0) -> list[float]:
-    """The server's RSS every `every_s` until `end`, sampled by a thread into the list returned."""
+    """The server's own RSS every `every_s` until `end`, sampled by a thread into the list returned."""
     series: list[float] = []
 
     def sample() -> None:
@@ -463,7 +465,7 @@ def _last_half(s: dict) -> str:
 def write_table(folder: Path = RESULTS) -> Path:
     """bench/results/load.md from every load*.json there."""
     head = ("| bundle | run | clients x s | requests | 200 | 429 | 504 | lost | duplicated | p50 / p95 / p99 ms "
-            "| RSS MiB after warm-up -> end | RSS, last half of the run | load average |\n|" + " --- |" * 13)
+            "| own RSS MiB after warm-up -> end | own RSS, last half of the run | load average |\n|" + " --- |" * 13)
     rows = []
     for path in sorted(folder.glob("load*.json")):
         s = json.loads(path.read_text())

@@ -141,11 +141,13 @@ class Ownership:
         return p
 
     def may_answer(self, p: Pending) -> bool:
-        """Whether the owner still answers `p`: nobody did, it was not frozen since, and the stand-ins
-        are not yet due."""
+        """Whether the owner still answers `p`: nobody did, it was not frozen since (also a freeze the
+        watcher has not ticked after yet: the engine's thread may resume first, and a peer whose link
+        the freeze broke would not hear the answer and answer again), and the stand-ins are not yet due."""
+        now = time.perf_counter()
         with self._cond:
-            return (p.answered_by is None and p.epoch == self._epoch
-                    and time.perf_counter() <= p.deadline + self.margin / 2)
+            return (p.answered_by is None and p.epoch == self._epoch and now - self._tick <= FREEZE_S
+                    and now <= p.deadline + self.margin / 2)
 
     def answered(self, request_id: str, server: str) -> None:
         """An answer was heard (our own included); one from a stand-in makes the owner a suspect."""

@@ -40,7 +40,7 @@ class Pipeline:
         return run_batch(self.bundle, [self.query(e, r) for e, r in requests], self.options)
 
     # ------------------------------------------------------------ warm-up
-    def synthetic_request(self, n_plans: int, seed: int = 0) -> SteerRequest:
+    def synthetic_request(self, n_plans: int, seed: int = 0, k: int | None = None) -> SteerRequest:
         """A steer request of the right shapes: grey images, mid-range proprio, random plans spread over
         the action range the model was trained on. Used for the warm-up and by benchmarks."""
         rng = np.random.default_rng(seed)
@@ -48,15 +48,18 @@ class Pipeline:
         wm = self.bundle.world_model
         low, high = (np.array(v, dtype=np.float32) for v in (wm.action_norm.low, wm.action_norm.high))
         plans = low + (high - low) * rng.uniform(0.25, 0.75, size=(n_plans, s.horizon, s.action_dim))
-        return SteerRequest(task="warm-up", plans=plans.astype(np.float32),
+        return SteerRequest(task="warm-up", plans=plans.astype(np.float32), k=k,
                             observation=Observation(
                                 images={c: np.full((s.image_size, s.image_size, 3), 128, np.uint8)
                                         for c in s.cameras},
                                 proprio=np.zeros(s.proprio_dim, np.float32)))
 
     def warm_up(self) -> None:
-        """One steer and one text verify through every stage, so that lazy initialisation (kernels,
-        tokenizer caches, allocator) happens before /readyz turns green."""
-        req = self.synthetic_request(2 * self.settings.default_k)
-        self.run([("steer", req)])
+        """The largest batch the engine forms (max_batch steer requests, max_batch_candidates candidates
+        in all), then one text verify, before /readyz turns green: lazy initialisation (kernels,
+        tokenizer caches) is done and the allocator holds its high-water mark, so a replica's memory
+        stays flat when load, or a failed peer's share of it, fills its batches."""
+        s = self.settings
+        k = max(1, min(s.max_k, s.max_batch_candidates // s.max_batch))
+        self.run([("steer", self.synthetic_request(2 * k, seed=i, k=k)) for i in range(s.max_batch)])
         self.run([("verify", VerifyRequest(task="warm-up", narrations=["the robot waits"]))])
