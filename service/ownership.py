@@ -110,12 +110,17 @@ class Ownership:
                 log.warning("%s did not answer in time: ranked last for %.0f s", server, SUSPECT_S)
             self._suspects[server] = until
 
+    def _freeze_unnoticed(self, now: float) -> bool:
+        """The watcher has not ticked for longer than a freeze: this process was just stopped and the
+        watcher has not yet run to say so (the caller holds the lock)."""
+        return now - self._tick > FREEZE_S
+
     def ranking(self, robot: str) -> list[str]:
         """The replicas in the order in which they answer for `robot`: by rendezvous hash, suspects
         last; this replica not at all while it may be stale (frozen just now, not yet announced)."""
         now = time.perf_counter()
         with self._cond:
-            me_stale = self._rejoining or now - self._tick > FREEZE_S
+            me_stale = self._rejoining or self._freeze_unnoticed(now)
             servers = [s for s in self._live if not (s == self.server_id and me_stale)]
             suspects = {s for s, until in self._suspects.items() if until > now}
         score = {s: hashlib.sha256(f"{robot}/{s}".encode()).digest() for s in servers}
@@ -146,7 +151,7 @@ class Ownership:
         the freeze broke would not hear the answer and answer again), and the stand-ins are not yet due."""
         now = time.perf_counter()
         with self._cond:
-            return (p.answered_by is None and p.epoch == self._epoch and now - self._tick <= FREEZE_S
+            return (p.answered_by is None and p.epoch == self._epoch and not self._freeze_unnoticed(now)
                     and now <= p.deadline + self.margin / 2)
 
     def answered(self, request_id: str, server: str) -> None:
