@@ -8,7 +8,11 @@ Both layouts of `meta/info.json`'s codebase_version are read:
         meta/episodes/*/*.parquet gives each episode's files and its time range in each video
 Cameras are features of dtype "video" (decoded with PyAV) or "image" (encoded images in the parquet);
 every frame is centre-cropped to a square and area-resized to the world model's image size by the
-function a robot's client applies to its camera frames (forewarn_client.steered.square)."""
+function a robot's client applies to its camera frames (forewarn_client.steered.square).
+
+The dataset's task strings (meta/tasks.parquet, v2: meta/tasks.jsonl) are kept: each demo's `tasks`
+attribute holds its episode's (what a labels function sees in Episode.attrs), and a dataset of a single
+task names the imported data (env_args["task"]) unless a task is given."""
 
 from __future__ import annotations
 
@@ -64,6 +68,7 @@ class LeRobotDataset:
         self.features: dict = self.info["features"]
         self.fps = float(self.info["fps"])
         self.episodes = self._episodes()
+        self.tasks = self._tasks()
 
     @property
     def camera_keys(self) -> list[str]:
@@ -93,8 +98,11 @@ class LeRobotDataset:
             pq = _need("pyarrow.parquet")
             files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
             if not files:
-                raise DataFileError(f"{self.root}: no meta/episodes/*/*.parquet files")
-            rows = [r for f in files for r in pq.read_table(f).to_pylist()]
+                unfinished = any((self.root / "data").glob("*/*.parquet"))
+                raise DataFileError(f"{self.root}: no meta/episodes/*/*.parquet files" + (
+                    f" though data/ holds frames{NOT_FINALIZED} (it writes the episode metadata)"
+                    if unfinished else ""))
+            rows = [r for f in files for r in _read_parquet(pq, f, self.root).to_pylist()]
         for i, r in enumerate(rows):
             for key in ("episode_index", "length"):
                 if key not in r:
@@ -105,6 +113,27 @@ class LeRobotDataset:
             if a.index == b.index:
                 raise DataFileError(f"{self.root}: episode {a.index} is listed twice in the episode metadata")
         return episodes
+
+    def _tasks(self) -> list[str]:
+        """The dataset's task strings in task_index order (empty when it lists none)."""
+        if self.version == "v2":
+            path = self.root / "meta" / "tasks.jsonl"
+            lines = path.read_text().splitlines() if path.is_file() else []
+            rows = [json.loads(line) for line in lines if line.strip()]
+        else:
+            path = self.root / "meta" / "tasks.parquet"
+            # LeRobotDataset writes a pandas frame indexed by the task string, with a task_index column
+            rows = _read_parquet(_need("pyarrow.parquet"), path, self.root).to_pylist() if path.is_file() else []
+        tasks = {}
+        for i, r in enumerate(rows):
+            text = r.get("task", r.get("__index_level_0__"))
+            if not isinstance(text, str) or "task_index" not in r:
+                raise DataFileError(f"{path}: row {i} has no task string and task_index (got {sorted(r)})")
+            tasks[int(r["task_index"])] = text
+        return [tasks[i] for i in sorted(tasks)]
+
+    def episode_tasks(self, ep: LeRobotEpisode) -> list[str]:
+        return [str(t) for t in ep.meta.get("tasks") or []]
 
     def _path(self, template_key: str, ep: LeRobotEpisode, video_key: str | None = None) -> Path:
         if self.version == "v2":
@@ -128,7 +157,7 @@ class LeRobotDataset:
         `cameras` (name -> feature key)."""
         pq = _need("pyarrow.parquet")
         path = self._path("data_path", ep)
-        table = pq.read_table(path, filters=[("episode_index", "=", ep.index)])
+        table = _read_parquet(pq, path, self.root, filters=[("episode_index", "=", ep.index)])
         if table.num_rows != ep.length:
             raise DataFileError(f"episode {ep.index}: {table.num_rows} frames in {path.relative_to(self.root)}, "
                                 f"meta/episodes says {ep.length}")
@@ -149,6 +178,19 @@ class LeRobotDataset:
                 offset = float(ep.meta.get(f"videos/{key}/from_timestamp", 0.0)) if self.version == "v3" else 0.0
                 images[name] = decode_video(self._path("video_path", ep, key), times + offset, self.fps, image_size)
         return images, proprio, actions
+
+
+NOT_FINALIZED = ": the dataset was not finished; its writer must call LeRobotDataset.finalize()"
+
+
+def _read_parquet(pq, path: Path, root: Path, **kwargs):
+    """A parquet table; a file without its footer (a ParquetWriter never closed, as LeRobotDataset leaves
+    its files until finalize()) is named as such."""
+    try:
+        return pq.read_table(path, **kwargs)
+    except (OSError, _need("pyarrow").ArrowException) as e:
+        raise DataFileError(f"{path.relative_to(root)}: not a complete parquet file ({e}){NOT_FINALIZED} "
+                            "(it writes each file's footer there)") from None
 
 
 def _vectors(table, key: str, where: str) -> np.ndarray:
@@ -229,9 +271,11 @@ def import_lerobot(root: str | Path, out: str | Path, cameras: list[str] | None 
                 g.attrs["num_samples"] = len(actions)
                 g.attrs["source"] = "lerobot"
                 g.attrs["episode"] = ep.index
+                g.attrs["tasks"] = json.dumps(ds.episode_tasks(ep))
                 total += len(actions)
             data.attrs["env_args"] = json.dumps({
-                "task": task or ds.root.name, "cameras": list(names), "fps": ds.fps, "image_size": image_size,
+                "task": task or (ds.tasks[0] if len(ds.tasks) == 1 else ds.root.name), "tasks": ds.tasks,
+                "cameras": list(names), "fps": ds.fps, "image_size": image_size,
                 "source": "lerobot", "codebase_version": ds.info["codebase_version"],
                 "proprio_key": proprio_key, "action_key": action_key})
             data.attrs["total"] = total
@@ -239,4 +283,5 @@ def import_lerobot(root: str | Path, out: str | Path, cameras: list[str] | None 
     finally:
         tmp.unlink(missing_ok=True)
     return {"out": str(out), "episodes": len(ds.episodes), "frames": total, "cameras": list(names),
+            "tasks": ds.tasks,
             "version": ds.info["codebase_version"], "seconds": round(time.time() - t0, 1)}

@@ -131,3 +131,41 @@ def test_a_labels_function_is_called_with_each_episode(imported_v2, v2):
                                               for a in v2[1]["action"]]
     with pytest.raises(DataFileError, match="labels function 'tests.lm.test_lerobot:nope'"):
         labels.label_function("tests.lm.test_lerobot:nope")
+
+
+def label_by_task(episode):
+    """A labels function that narrates in the words of the episode's own task string."""
+    return [{"start": 0, "end": 64, "narration": f"the robot tries to {episode.attrs['tasks'][0]}"}]
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_the_datasets_task_strings_name_the_data_and_reach_a_labels_function(tmp_path, version):
+    from training.data import dataset_info
+
+    write_lerobot(tmp_path / "mug", version, episodes=2, codec="libx264")
+    import_lerobot(tmp_path / "mug", tmp_path / "out.hdf5", image_size=16, progress=False)
+    env = dataset_info(tmp_path / "out.hdf5")["env_args"]
+    assert env["task"] == "pick up the mug" and env["tasks"] == ["pick up the mug"]
+    rows = labels.compute_labels(labels.label_function("tests.lm.test_lerobot:label_by_task"), tmp_path / "out.hdf5")
+    assert [r["narration"] for r in rows] == ["the robot tries to pick up the mug"] * 2
+    import_lerobot(tmp_path / "mug", tmp_path / "named.hdf5", image_size=16, task="mug", progress=False)
+    assert dataset_info(tmp_path / "named.hdf5")["env_args"]["task"] == "mug"  # --task still wins
+
+
+def test_a_dataset_whose_writer_never_called_finalize_is_named(tmp_path):
+    import shutil
+
+    root = tmp_path / "mug"
+    write_lerobot(root, "v3.0", episodes=2, codec="libx264")
+    cut = tmp_path / "cut"
+    shutil.copytree(root, cut)
+    data = cut / "data/chunk-000/file-000.parquet"
+    data.write_bytes(data.read_bytes()[:-200])  # a ParquetWriter not closed: no footer yet
+    with pytest.raises(DataFileError, match=r"data/chunk-000/file-000.parquet: not a complete parquet file .*"
+                                            r"must call LeRobotDataset.finalize\(\)"):
+        import_lerobot(cut, tmp_path / "x.hdf5", progress=False)
+    shutil.rmtree(root / "meta/episodes")  # the episode metadata is written by finalize()
+    with pytest.raises(DataFileError, match=r"no meta/episodes/\*/\*.parquet files though data/ holds frames: .*"
+                                            r"must call LeRobotDataset.finalize\(\)"):
+        import_lerobot(root, tmp_path / "x.hdf5", progress=False)
+    assert not (tmp_path / "x.hdf5").exists()
