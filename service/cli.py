@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("training.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
     "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
     "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),
+    "openpi-proxy": ("service.openpi.proxy", "steer an openpi robot: a proxy in front of its openpi policy server"),
     "openapi": ("service.openapi_cmd", "print the OpenAPI document of the HTTP app as YAML"),
 }
 

@@ -1,0 +1,103 @@
+"""Where the proxy's choice is made: `bundle:DIR` in this process (models.steering, as `forewarn serve`
+loads the bundle), or a running `forewarn serve` over HTTP (http(s)://...) or zenoh (zenoh[:ENDPOINT]).
+Each answers a /steer document (chosen, plan, candidates, abstain, ...) and says what the bundle
+expects of a request (cameras, image size, proprio, horizon, action size)."""
+
+from __future__ import annotations
+
+import asyncio
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Expects:
+    bundle_id: str
+    cameras: tuple[str, ...]
+    image_size: int
+    proprio_dim: int
+    horizon: int
+    action_dim: int
+
+
+class SteeringTimeout(Exception):
+    """The steering did not answer within the deadline."""
+
+
+class InProcess:
+    """The bundle in this process. One decision at a time on one worker thread, so that a decision that
+    overran its deadline finishes there instead of piling up beside the next."""
+
+    def __init__(self, directory: str, threshold: float | None = None):
+        from models.bundle import Bundle
+        from models.options import DEFAULT_OPTIONS, SteerOptions
+        from service.spec import ModelSpec
+
+        self.bundle = Bundle.load_for_serving(directory)
+        spec = ModelSpec.from_bundle(self.bundle)
+        self.expects = Expects(spec.bundle_id, spec.cameras, spec.image_size, spec.proprio_dim, spec.horizon,
+                               spec.action_dim)
+        self.options = DEFAULT_OPTIONS if threshold is None else SteerOptions(abstain_threshold=threshold)
+        self.name = f"bundle:{directory}"
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="forewarn-steer")
+
+    def _steer(self, task: str, observation: dict, plans: np.ndarray, k: int) -> dict:
+        from models.steering import steer
+        from service.responses import body
+        from service.schemas import ReturnFlags
+
+        decision = steer(self.bundle, observation, plans, task, k, self.options)
+        return {**body(decision, ReturnFlags()), "timings_ms": decision.stage_ms, "bundle": self.expects.bundle_id}
+
+    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float) -> dict:
+        job = asyncio.get_running_loop().run_in_executor(self._worker, self._steer, task, observation, plans, k)
+        try:
+            return await asyncio.wait_for(asyncio.shield(job), deadline_ms / 1000)
+        except TimeoutError:
+            raise SteeringTimeout(f"steering took longer than the deadline of {deadline_ms:g} ms") from None
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=False, cancel_futures=True)
+
+
+class Remote:
+    """A running `forewarn serve`, through forewarn_client (retries, failover, the request's deadline)."""
+
+    def __init__(self, target: str, api_key: str | None = None, timeout_s: float = 30.0):
+        from forewarn_client import Client
+
+        if target.startswith(("http://", "https://")):
+            self.client = Client(target, api_key=api_key, timeout_s=timeout_s, retries=1)
+        else:
+            endpoint = target.partition(":")[2]
+            self.client = Client.zenoh(connect=[endpoint] if endpoint else (), api_key=api_key, timeout_s=timeout_s,
+                                       retries=1)
+            self.client.wait_for_servers(1, timeout_s)
+        info = self.client.info()
+        obs, act = info["observation"], info["action"]
+        self.expects = Expects(info["bundle"]["id"], tuple(obs["cameras"]), int(obs["image_shape"][0]),
+                               int(obs["proprio_dim"]), int(act["horizon"]), int(act["dim"]))
+        self.name = target
+
+    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float) -> dict:
+        from forewarn_client.client import DEADLINE_GRACE_S
+
+        call = asyncio.to_thread(self.client.steer, task, observation, plans, k=k, deadline_ms=deadline_ms)
+        try:
+            return await asyncio.wait_for(call, deadline_ms / 1000 + DEADLINE_GRACE_S)
+        except TimeoutError:
+            raise SteeringTimeout(f"the steering service did not answer within {deadline_ms:g} ms") from None
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def open_target(target: str, api_key: str | None = None, timeout_s: float = 30.0, threshold: float | None = None):
+    """bundle:DIR, an http(s) URL or zenoh[:ENDPOINT]."""
+    if target.startswith("bundle:"):
+        return InProcess(target.partition(":")[2], threshold)
+    if target.startswith(("http://", "https://", "zenoh")):
+        return Remote(target, api_key, timeout_s)
+    raise ValueError(f"--steer: expected bundle:DIR, an http(s) URL or zenoh[:ENDPOINT], got {target!r}")
