@@ -43,6 +43,8 @@ import torch.nn as nn
 from safetensors.torch import load_file, save_file
 from transformers import DynamicCache
 
+from models.projector import LatentProjector
+
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 LATENT_MARK = "<|latents|>"  # stands in the prompt text where the soft tokens go
 
@@ -250,7 +252,7 @@ class LatentLM(nn.Module):
         self.lora = lora or LoraSettings()
         self.hidden = model.get_input_embeddings().embedding_dim
         p = model.get_input_embeddings().weight
-        self.projector = nn.Linear(latent_dim, self.hidden).to(device=p.device, dtype=p.dtype)
+        self.projector = LatentProjector(latent_dim, self.hidden, n_latents).to(device=p.device, dtype=p.dtype)
         self.share_prefix = True  # run the prompts' common prefix once (off only to measure what it saves)
         self.cache_prefix = True  # keep a shared prefix's KV between calls (off only to measure it)
         self.cache_scores = True  # label_logprobs() answers a repeated call from memory (off: to measure it)
@@ -298,16 +300,16 @@ class LatentLM(nn.Module):
         self.model.eval()
 
     def load_projector(self, path: Path) -> None:
-        state = load_file(str(path))
-        w = state.get("weight")
-        if w is None or tuple(w.shape) != (self.hidden, self.latent_dim):
-            raise ValueError(f"projector: {path} holds weight {None if w is None else tuple(w.shape)}, "
-                             f"this model needs ({self.hidden}, {self.latent_dim})")
-        self.projector.load_state_dict({k: v.to(self.projector.weight.dtype) for k, v in state.items()})
+        try:
+            proj = LatentProjector.from_tensors(load_file(str(path)), self.latent_dim, self.hidden, self.n_latents)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+        self.projector = proj.to(self.device, self.dtype).eval()
+        if proj.readout is not None:
+            proj.readout.float()  # the probe's wide dot product stays in float32 (LatentProjector.class_posterior)
 
     def save_projector(self, path: Path) -> None:
-        save_file({k: v.detach().float().cpu().contiguous() for k, v in self.projector.state_dict().items()},
-                  str(path))
+        save_file(self.projector.tensors(), str(path))
 
     def save_adapter(self, name: str, out_dir: Path) -> None:
         """One adapter as a standard flat peft directory (adapter_config.json + adapter_model.safetensors)."""

@@ -3,7 +3,12 @@ names the window's true outcome category (training.narration_categories: the sim
 rules, or the nearest labelled narration for a user's data); each bundle is scored on
 its held-out test episodes (or on every episode of a file it never saw, e.g. unseen scenes), from
 imagined latents (what the service sees) and from posterior latents of the real frames, with per-class
-accuracy and a confusion matrix."""
+accuracy and a confusion matrix.
+
+Beside each narrator, its ceiling: a latent probe (training.latent_probe) fitted on the train split of
+the bundle's own training data only and scored on the same windows, on imagined and on posterior
+latents. What the narrator loses is narrator - imagined probe; what the world model's imagination
+loses is imagined probe - posterior probe."""
 
 from __future__ import annotations
 
@@ -39,10 +44,50 @@ def _episodes(bundle, data: Path, which: str) -> list:
     return episodes
 
 
+def _scores(ws: list, predicted: list[str]) -> dict:
+    confusion: dict[str, Counter] = {}
+    for w, p in zip(ws, predicted, strict=True):
+        confusion.setdefault(w.category, Counter())[p] += 1
+    return {"gt_accuracy": sum(p == w.category for p, w in zip(predicted, ws, strict=True)) / len(ws),
+            "per_category": {c: round(row[c] / row.total(), 3) for c, row in sorted(confusion.items())},
+            "counts": {c: row.total() for c, row in sorted(confusion.items())},
+            "confusion": {c: dict(row.most_common()) for c, row in sorted(confusion.items())}}
+
+
+def training_data(bundle, override: Path | None = None) -> Path | str:
+    """The bundle's training data file (or `override`), or why there is none to fit a probe on. A
+    regenerated copy (`sim generate` with the same seed) holds the same episodes in other bytes, so the
+    file is taken by its recorded path, and its split by the bundle's split seed."""
+    training = bundle.manifest.get("training") or {}
+    path = override or (Path(training["data"]) if training.get("data") else None)
+    if path is None or not Path(path).is_file():
+        return f"the bundle's training data ({path or 'not recorded'}) is not here; pass --train-data"
+    return Path(path)
+
+
+def fit_ceiling_probe(bundle, train_data: Path, oracle: bool):
+    """The probe on the train split of the bundle's training data, its weight decay chosen on the
+    validation split; it records those episodes so that scoring it on one of them fails."""
+    from models.backbone import sha256_file
+    from training.latent_probe import fit_probe
+    from training.vqa import build_vqa
+
+    training = bundle.manifest.get("training") or {}
+    split_seed = int(training.get("split_seed", training.get("seed", 0)))
+    sets = build_vqa(train_data, bundle.world_model, oracle=oracle, split_seed=split_seed, splits=("train", "val"))
+    train, val = sets["train"], sets["val"]
+    return fit_probe(train.latents, train.categories, val.latents, val.categories,
+                     seen={sha256_file(train_data): set(train.episodes) | set(val.episodes)})
+
+
 @torch.no_grad()
 def narration_report(bundle_path: Path, data: Path, max_episodes: int | None = None, episodes: str = "test",
-                     batch: int = 16) -> dict:
-    """GT accuracy of one bundle's narrations, overall, per class and as a confusion matrix."""
+                     batch: int = 16, train_data: Path | None = None, probe: bool = True,
+                     probes: dict | None = None) -> dict:
+    """GT accuracy of one bundle's narrations, overall, per class and as a confusion matrix, and beside
+    it the latent probe's (unless `probe` is False or the bundle's training data is not at hand).
+    `probes` keeps fitted probes across calls: narrators of one world model share their ceiling."""
+    from models.backbone import sha256_file
     from models.bundle import Bundle
     from training.data import dataset_info
     from training.vqa import window_latents, windows
@@ -52,22 +97,29 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int | None = N
     task = (dataset_info(data).get("env_args") or {}).get("task") or training.get("task", "")
     ws = windows(_episodes(b, data, episodes)[:max_episodes])
     categorise = categoriser(task, [w.narration for w in ws], [w.category for w in ws])
+    fit_data = training_data(b, train_data) if probe else "not asked for"
     out = {"bundle": b.bundle_id, "trained_on": "oracle" if training.get("oracle") else "imagined",
            "task": task, "data": str(data), "episodes": episodes, "windows": len(ws),
-           "metric": "category" if has_rules(task) else "nearest label"}
+           "metric": "category" if has_rules(task) else "nearest label",
+           "probe": {"fitted_on": str(fit_data), "split": "train"} if isinstance(fit_data, Path) else
+                    {"missing": fit_data}}
+    data_sha = sha256_file(data)
     for kind in LATENT_KINDS:
         latents = window_latents(b.world_model, ws, oracle=kind == "oracle")
         texts = [t for i in range(0, len(ws), batch) for t in b.narrator.narrate(latents[i:i + batch])]
         predicted = [categorise(w.phase, t) or NO_CATEGORY for w, t in zip(ws, texts, strict=True)]
-        confusion: dict[str, Counter] = {}
-        for w, p in zip(ws, predicted, strict=True):
-            confusion.setdefault(w.category, Counter())[p] += 1
-        out[kind] = {"gt_accuracy": sum(p == w.category for p, w in zip(predicted, ws, strict=True)) / len(ws),
-                     "per_category": {c: round(row[c] / row.total(), 3) for c, row in sorted(confusion.items())},
-                     "counts": {c: row.total() for c, row in sorted(confusion.items())},
-                     "confusion": {c: dict(row.most_common()) for c, row in sorted(confusion.items())},
+        out[kind] = {**_scores(ws, predicted),
                      "examples": [{"true": w.narration, "predicted": t, "category": w.category, "matched": p}
                                   for w, t, p in list(zip(ws, texts, predicted, strict=True))[:6]]}
+        if isinstance(fit_data, Path):
+            key = (b.manifest["files"][b.manifest["world_model"]["weights"]], str(fit_data),
+                   training.get("split_seed", training.get("seed", 0)), kind)
+            probes = {} if probes is None else probes
+            if key not in probes:
+                probes[key] = fit_ceiling_probe(b, fit_data, oracle=kind == "oracle")
+            ceiling = probes[key]
+            ceiling.check_unseen(data_sha, [w.episode.name for w in ws])
+            out[kind]["probe"] = {**_scores(ws, ceiling.predict(latents)), "weight_decay": ceiling.decay}
     return out
 
 
@@ -102,6 +154,21 @@ def markdown_tables(reports: list[dict]) -> tuple[dict, str]:
                          + ", ".join(f"{a:.2f}" for a in accs) + " |")
             class_lines.append(f"| {row} | " + " | ".join(f"{per_class[c]:.2f}" if c in per_class else "-"
                                                          for c in classes) + " |")
+    for kind, words in LATENT_KINDS.items():  # the ceiling: the same for every narrator of one world model
+        if not all("probe" in r[kind] for r in reports):
+            continue
+        accs = [r[kind]["probe"]["gt_accuracy"] for r in reports]
+        per_class = {c: statistics.mean(r[kind]["probe"]["per_category"][c] for r in reports) for c in classes
+                     if all(c in r[kind]["probe"]["per_category"] for r in reports)}
+        row = f"latent probe, fitted on the training data's train split (ceiling on {words})"
+        table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs),
+                      "per_category": per_class}
+        lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
+                     + ", ".join(f"{a:.2f}" for a in accs) + " |")
+        class_lines.append(f"| {row} | " + " | ".join(f"{per_class[c]:.2f}" if c in per_class else "-"
+                                                     for c in classes) + " |")
+    if "missing" in r0["probe"]:
+        lines.append(f"\nNo latent-probe ceiling: {r0['probe']['missing']}.")
     for trained in ("imagined", "oracle"):
         group = [r for r in reports if r["trained_on"] == trained]
         if not group:
@@ -119,7 +186,9 @@ def markdown_tables(reports: list[dict]) -> tuple[dict, str]:
 
 
 def run_narration(args) -> dict:
-    reports = [narration_report(p, args.data, args.max_episodes, args.episodes) for p in args.bundle]
+    probes: dict = {}
+    reports = [narration_report(p, args.data, args.max_episodes, args.episodes, train_data=args.train_data,
+                                probe=args.probe, probes=probes) for p in args.bundle]
     table, markdown = markdown_tables(reports)
     print(markdown)
     return {"table": table, "bundles": reports, "markdown": markdown}

@@ -1,4 +1,4 @@
-"""`forewarn eval narration|choice|latency|sensitivity`: the paper's narration table
+"""`forewarn eval narration|choice|latency|sensitivity|requirements`: the paper's narration table
 (training.eval_narration), verifier accuracy on seen vs unseen task descriptions, CPU/GPU latency of
 the LM stages, and the verifier's task sensitivity (training.sensitivity)."""
 
@@ -238,6 +238,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="test: the bundle's held-out test split of its training data; all: every episode of "
                          "a file the bundle never trained on (e.g. generated with unseen scene variations)")
     na.add_argument("--max-episodes", type=int, help="at most this many episodes")
+    na.add_argument("--train-data", type=Path, help="the bundles' training data, for the latent probe's fit "
+                    "(default: the file bundle.json names)")
+    na.add_argument("--no-probe", dest="probe", action="store_false", help="leave out the latent-probe ceiling")
     se = sub.add_parser("sensitivity", help="does the verifier's choice flip when the task flips (held-out pairs)")
     src = se.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
@@ -246,7 +249,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     se.add_argument("--split", choices=["eval", "dev"], default="eval")
     se.add_argument("--data", type=Path, help="also score the bundle's narrator's own narrations of this "
                     "dataset's held-out test windows (the bundle's training data)")
-    for s in (ch, lat, na, se):
+    rq = sub.add_parser("requirements", help="every requirement of instructions as users write them (held-out items)")
+    src = rq.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
+    src.add_argument("--cross-encoder", type=Path, help="a train-cross-encoder verifier directory")
+    rq.add_argument("--requirements", choices=["clauses", "whole"],
+                    help="how the cross-encoder reads an instruction (default: the bundle's; clauses)")
+    rq.add_argument("--objects", nargs="+", choices=["cup", "fork"], help="item objects (default: the bundle's task's)")
+    rq.add_argument("--split", choices=["eval", "dev"], default="eval")
+    rq.add_argument("--combinations", type=int, default=8, help="candidate sets per item and view")
+    rq.add_argument("--data", type=Path, help="also score the bundle's narrator's own narrations of this "
+                    "dataset's held-out test windows (the bundle's training data)")
+    for s in (ch, lat, na, se, rq):
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
         s.add_argument("--threads", type=int, help="torch CPU threads")
@@ -256,9 +270,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
-    from training import sensitivity
+    from training import requirements_eval, sensitivity
 
-    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "sensitivity": sensitivity.run}
+    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "sensitivity": sensitivity.run,
+            "requirements": requirements_eval.run}
     try:
         result = runs[args.what](args)
     except ValueError as e:  # bad input (a dataset or bundle that does not fit): a message, not a traceback

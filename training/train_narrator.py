@@ -4,7 +4,11 @@ dataset, with a frozen world model, and write a complete bundle.
     forewarn train-narrator --data data/cup.hdf5 --world-model runs/wm --verifier runs/verifier/verifier_adapter \
         --out bundles/cup
 
-The projector is trained fully, the LoRA adapter on top of the frozen backbone. Windows are drawn
+The projector is trained fully, the LoRA adapter on top of the frozen backbone. By default the
+projector carries a readout token (models.projector): an outcome probe over all 16 states, fitted on
+the train split first and frozen, whose class posterior enters the LM through learnt class embeddings,
+while the per-state tokens of half the training windows are zeroed (--state-dropout) so that the LM
+learns to read it; --no-readout trains the per-state projector alone. Windows are drawn
 class-balanced (--balance); every --val-every steps the held-out validation episodes are narrated and
 the state whose narrations name the right outcome most often (then the lowest validation loss) is the
 one the bundle gets. The run is time-boxed (--minutes), stops when validation stops improving
@@ -22,7 +26,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-import torch.nn as nn
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
@@ -30,11 +33,13 @@ from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_steps, load_backb
 from models.bundle import Bundle
 from models.lm_runtime import LatentLM, LoraSettings
 from models.narrator import Narrator
+from models.projector import LatentProjector
 from models.verifiers import CHOICE_METHODS, VerifierSpec
 from models.verifiers.local import TRAINED_CHOICE_METHOD, read_verifier_meta, trained_spec
 from models.world_model import WorldModel
 from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
 from training.data import DataFileError
+from training.latent_probe import LatentProbe, fit_probe
 from training.losses import narration_loss
 from training.narration_categories import categoriser
 from training.vqa import VQASet, build_vqa
@@ -54,46 +59,50 @@ def validation_loss(lm: LatentLM, vqa: VQASet, batch: int) -> float:
     return total / max(n, 1)
 
 
-class StandardizedProjector(nn.Module):
-    """The projector during training: the linear layer sees latents standardised per dimension with
-    training-set statistics (deter and stoch differ in scale by orders of magnitude, and a few large
-    dimensions would otherwise dominate the first steps). folded() turns it back into the plain
-    nn.Linear(latent_dim -> hidden) that the bundle stores and serving applies to raw latents."""
+class StandardizedProjector(LatentProjector):
+    """The projector during training: the per-state linear layer sees latents standardised per
+    dimension with training-set statistics (deter and stoch differ in scale by orders of magnitude, and
+    a few large dimensions would otherwise dominate the first steps). folded() turns it back into the
+    plain LatentProjector that the bundle stores and serving applies to raw latents."""
 
-    def __init__(self, linear: nn.Linear, latents: torch.Tensor):
-        super().__init__()
-        self.linear = linear
+    def __init__(self, latent_dim: int, hidden: int, latents: torch.Tensor, n_classes: int = 0,
+                 state_dropout: float = 0.0):
+        super().__init__(latent_dim, hidden, latents.shape[1], n_classes, state_dropout)
         flat = latents.reshape(-1, latents.shape[-1]).float()
-        self.register_buffer("mean", flat.mean(0).to(linear.weight))
-        self.register_buffer("std", (flat.std(0) + 1e-3).to(linear.weight))
+        self.register_buffer("mean", flat.mean(0))
+        self.register_buffer("std", flat.std(0) + 1e-3)
 
-    @property
-    def weight(self) -> torch.Tensor:
-        return self.linear.weight
-
-    @property
-    def bias(self) -> torch.Tensor:
-        return self.linear.bias
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.linear((x - self.mean) / self.std)
+    def per_state(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.linear((latents - self.mean.to(latents.dtype)) / self.std.to(latents.dtype))
 
     @torch.no_grad()
-    def folded(self) -> nn.Linear:
-        out = nn.Linear(self.linear.in_features, self.linear.out_features).to(self.linear.weight)
-        out.weight.copy_(self.linear.weight / self.std)
-        out.bias.copy_(self.linear.bias - out.weight @ self.mean)
-        return out
+    def folded(self) -> LatentProjector:
+        out = LatentProjector(self.linear.in_features, self.linear.out_features, self.n_latents, self.n_classes)
+        out = out.to(self.linear.weight)
+        out.linear.weight.copy_(self.linear.weight / self.std)
+        out.linear.bias.copy_(self.linear.bias - out.linear.weight @ self.mean)
+        if self.readout is not None:
+            out.readout.load_state_dict(self.readout.state_dict())
+            out.classes.copy_(self.classes)
+        return out.eval()
 
 
-def _match_embedding_scale(lm: LatentLM, latents: torch.Tensor) -> None:
-    """Start the projector at the scale of the backbone's token embeddings, so the first steps do not
-    feed the LM soft tokens far larger (or smaller) than anything it has seen."""
+def training_projector(lm: LatentLM, train_set: VQASet, probe: LatentProbe | None,
+                       state_dropout: float) -> StandardizedProjector:
+    """A fresh projector for `lm`: per-state tokens at the scale of the backbone's token embeddings (so
+    the first steps do not feed the LM soft tokens far larger or smaller than anything it has seen)
+    and, with a probe, the readout token: the probe frozen, one embedding per outcome class."""
+    proj = StandardizedProjector(lm.latent_dim, lm.hidden, train_set.latents, len(probe.classes) if probe else 0,
+                                 state_dropout).to(device=lm.device, dtype=lm.dtype)
     with torch.no_grad():
         emb_std = lm.model.get_input_embeddings().weight.float().std()
-        out_std = lm.project(latents[:256]).float().std()
-        lm.projector.weight.mul_(emb_std / out_std)
-        lm.projector.bias.zero_()
+        proj.linear.weight.mul_(emb_std / proj.per_state(train_set.latents[:256].to(lm.device)).float().std())
+        proj.linear.bias.zero_()
+        if probe is not None:
+            proj.readout.weight.copy_(probe.weight)
+            proj.readout.bias.copy_(probe.bias)
+            proj.classes.normal_(0.0, float(emb_std))
+    return proj
 
 
 def check_world_model_held_out(world_model: Path, test_episodes: list[str]) -> None:
@@ -134,7 +143,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
           oracle: bool = False, seed: int = 0, device: str | None = None, name: str | None = None,
           choice_method: str = TRAINED_CHOICE_METHOD, val_every: int | None = None, precision: str = "auto",
           split_seed: int = 0, balance: float = 0.5, patience: int | None = None, checkpoint: Path | None = None,
-          resume: bool = True) -> dict:
+          resume: bool = True, readout: bool = True, state_dropout: float = 0.5) -> dict:
     """Train on the split's train windows (drawn class-balanced), validate every `val_every` steps on its
     val windows (greedy narration accuracy, then loss) and write the best validated state as a bundle.
     Stops after `epochs`, at the `minutes` budget (total over resumed runs) or after `patience`
@@ -157,11 +166,15 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     # bf16 autocast for the training steps only (validation and the written bundle stay in the model's dtype)
     bf16 = bf16_steps(precision, model.device)
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
-    lm.projector = StandardizedProjector(lm.projector, train_set.latents)
-    _match_embedding_scale(lm, train_set.latents)
+    probe = None
+    if readout:  # the outcome probe the readout token carries, fitted on the train split (val picks its decay)
+        probe = fit_probe(train_set.latents, train_set.categories, val_set.latents, val_set.categories)
+        print(f"readout probe: {len(probe.classes)} classes, weight decay {probe.decay:g}", flush=True)
+    lm.projector = training_projector(lm, train_set, probe, state_dropout)
     lora_params = [p for n, p in lm.model.named_parameters() if p.requires_grad]
+    projector_params = [p for p in lm.projector.parameters() if p.requires_grad]  # not the frozen probe
     optimizer = torch.optim.AdamW([{"params": lora_params, "lr": lr},
-                                   {"params": lm.projector.parameters(), "lr": projector_lr}], weight_decay=0.0)
+                                   {"params": projector_params, "lr": projector_lr}], weight_decay=0.0)
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     trainable = Trainable(lm)
     steps_per_epoch = (len(train_set) + batch - 1) // batch
@@ -169,7 +182,8 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     val_every = val_every or steps_per_epoch
     settings = {"data": str(data), "world_model": str(world_model), "oracle": oracle, "seed": seed,
                 "split_seed": split_seed, "batch": batch, "lr": lr, "projector_lr": projector_lr, "epochs": epochs,
-                "balance": balance, "backbone": backbone}
+                "balance": balance, "backbone": backbone, "readout": readout,
+                "state_dropout": state_dropout if readout else 0.0}
     ckpt = checkpoint or out.with_name(out.name + ".checkpoint")
     state = {"step": 0, "history": [], "best": None, "train_seconds": 0.0, "stopped": "epochs",
              "settings": settings}
@@ -234,7 +248,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
                 loss = narration_loss(lm, train_set.latents[idx], [train_set.narrations[j] for j in idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_([*lora_params, *lm.projector.parameters()], 1.0)
+            torch.nn.utils.clip_grad_norm_([*lora_params, *projector_params], 1.0)
             optimizer.step()
             state["step"] += 1
             state["train_seconds"] = time.time() - t_run
@@ -261,6 +275,7 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     info = {**settings, "data_sha256": sha256_file(data), "steps": state["step"], "stopped": state["stopped"],
             "epochs_run": round(state["step"] / steps_per_epoch, 2), "bf16_steps": bf16, "best": state["best"],
             "history": state["history"], "task": train_set.task,
+            **({"readout_probe": {"classes": probe.classes, "weight_decay": probe.decay}} if probe else {}),
             "split": {k: v.extra["episodes"] for k, v in sets.items()}, "seconds": round(time.time() - t0, 1)}
     Bundle.write(out, wm, lm, name or f"{train_set.task or 'bundle'}-narrator", backbone,
                  action_horizon=int(train_set.extra.get("horizon", 64)), verifier=verifier_spec, extra=info)
@@ -290,6 +305,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--balance", type=float, default=0.5,
                    help="class-balanced sampling: window weight count(category)**-BALANCE (0 uniform, 1 equal)")
     p.add_argument("--patience", type=int, help="stop after this many validations without a better one")
+    p.add_argument("--no-readout", dest="readout", action="store_false",
+                   help="per-state soft tokens only: no outcome-probe readout token (the earlier recipe)")
+    p.add_argument("--state-dropout", type=float, default=0.5,
+                   help="with the readout: share of training windows whose per-state tokens are zeroed")
     p.add_argument("--checkpoint", type=Path, help="checkpoint directory (default: OUT.checkpoint beside the bundle)")
     p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing checkpoint")
     p.add_argument("--threads", type=int, help="torch CPU threads")
@@ -305,7 +324,7 @@ def run(args: argparse.Namespace) -> int:
         info = train(args.data, args.world_model, args.out, args.verifier, args.backbone, args.minutes, args.epochs,
                      args.batch, args.lr, args.projector_lr, args.oracle, args.seed, args.device, args.name,
                      args.choice_method, args.val_every, args.precision, args.split_seed, args.balance,
-                     args.patience, args.checkpoint, args.resume)
+                     args.patience, args.checkpoint, args.resume, args.readout, args.state_dropout)
     except (DataFileError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -141,13 +141,35 @@ def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(t
         assert sum(sum(row.values()) for row in confusion.values()) == report["windows"]
         for c, row in confusion.items():  # per-class accuracy is the confusion matrix's diagonal share
             assert report[kind]["per_category"][c] == round(row.get(c, 0) / sum(row.values()), 3)
+        probe = report[kind]["probe"]  # the ceiling, scored on the same windows
+        assert sum(probe["counts"].values()) == report["windows"] and 0.0 <= probe["gt_accuracy"] <= 1.0
+    assert report["probe"] == {"fitted_on": str(dataset), "split": "train"}
     assert "FOREWARN (trained on imagined latents, evaluated on imagined latents)" in result["table"]
+    assert "latent probe, fitted on the training data's train split (ceiling on imagined latents)" in result["table"]
     assert "Confusion, FOREWARN on imagined latents" in result["markdown"]
     # `--episodes all` is for files the bundle never saw: its own training data is refused
     args = parser.parse_args(["narration", "--bundle", str(trained_bundle), "--data", str(dataset),
                               "--episodes", "all"])
     assert evaluate.run(args) == 2
     assert "this is the bundle's training data" in capsys.readouterr().err
+
+
+def test_the_ceiling_probe_fails_when_a_scored_test_window_reached_its_fit(trained_bundle, dataset, tmp_path):
+    import shutil
+
+    from training.eval_narration import narration_report
+
+    manifest = Bundle.read_manifest(trained_bundle)
+    seen = set(manifest["training"]["split"]["train"]) | set(manifest["training"]["split"]["val"])
+    assert seen.isdisjoint(manifest["training"]["split"]["test"])
+    report = narration_report(trained_bundle, dataset)  # the recorded split: the test windows are unseen
+    assert "probe" in report["imagined"]
+    # the probe re-splits the file with the bundle's split seed: another seed puts test episodes in its fit
+    leaky = shutil.copytree(trained_bundle, tmp_path / "leaky")
+    path = leaky / "bundle.json"
+    path.write_text(path.read_text().replace('"split_seed": 0', '"split_seed": 3'))
+    with pytest.raises(ValueError, match="probe: fitted on [0-9]+ of the scored episodes"):
+        narration_report(leaky, dataset)
 
 
 def narrator_args(dataset, world_model_dir, tiny_bundle, out, *extra):
@@ -219,12 +241,18 @@ def test_category_matcher_agrees_with_every_sim_narration_template():
                     assert narration_category(task, phase, text) == category, text
 
 
-def test_the_standardised_training_projector_folds_into_the_same_plain_linear():
+@pytest.mark.parametrize("n_classes", [0, 3])
+def test_the_standardised_training_projector_folds_into_the_same_plain_projector(n_classes):
+    from models.projector import LatentProjector
+
     torch.manual_seed(5)
     latents = torch.randn(20, 16, 12) * torch.logspace(-2, 2, 12) + torch.linspace(-5, 5, 12)
-    proj = train_narrator.StandardizedProjector(torch.nn.Linear(12, 7), latents)
+    proj = train_narrator.StandardizedProjector(12, 7, latents, n_classes, state_dropout=0.5).eval()
+    if n_classes:
+        torch.nn.init.normal_(proj.readout.weight, std=0.05)
+        torch.nn.init.normal_(proj.classes)
     folded = proj.folded()
-    assert type(folded) is torch.nn.Linear
+    assert type(folded) is LatentProjector and folded.n_classes == n_classes
     torch.testing.assert_close(folded(latents), proj(latents), rtol=1e-4, atol=1e-4)
 
 
