@@ -5,6 +5,7 @@ simulator's openpi policy server as a child process that can be killed."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import subprocess
 import sys
 import threading
@@ -58,6 +59,8 @@ def openpi_server(policy, metadata: dict | None = None, port: int | None = None)
         task = asyncio.create_task(server.run())
         await stop.wait()
         task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
     return LoopThread(serve, port)
 

@@ -73,9 +73,9 @@ class Upstream:
             return dict((await self._live())[0].metadata)
 
     async def sample(self, frame: bytes, n: int) -> list[dict]:
-        """N decoded answers to one observation frame (the robot's bytes, forwarded as they came)."""
+        """N decoded answers to one observation frame (the robot's bytes, forwarded as they came). A
+        connection lost on the way is reconnected once; its chunks go to the connections that are up."""
         async with self._lock:
-            live = await self._live()
             answers: list[dict | None] = [None] * n
             todo = list(range(n - 1, -1, -1))  # popped from the end: answer 0 is asked for first
             failure: list[Exception] = []
@@ -101,13 +101,14 @@ class Upstream:
                         failure.append(UpstreamError(f"undecodable answer: {e}", slot.url))
                         return
 
-            await asyncio.gather(*(work(s) for s in live))
-            if failure:
-                raise failure[0]
-            if todo:
-                raise UpstreamUnavailable(f"the openpi policy servers went away with {len(todo)} of {n} chunks "
-                                          f"unanswered ({', '.join(self.urls)})")
-            return answers
+            for _ in range(2):
+                await asyncio.gather(*(work(s) for s in await self._live()))
+                if failure:
+                    raise failure[0]
+                if not todo:
+                    return answers
+            raise UpstreamUnavailable(f"the openpi policy servers keep dropping the connection with {len(todo)} of "
+                                      f"{n} chunks unanswered ({', '.join(self.urls)})")
 
     async def _drop(self, slot: _Slot) -> None:
         ws, slot.ws = slot.ws, None
