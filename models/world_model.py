@@ -361,9 +361,8 @@ class WorldModel(nn.Module):
 
 
 def downsample(latents: torch.Tensor, n: int = 16) -> torch.Tensor:
-    """[..., T, D] -> [..., n, D]: n evenly spaced states, the first and the last included."""
+    """[..., T, D] -> [..., n, D]: n evenly spaced states, the first and the last included. A plan
+    shorter than n (openpi's 10-step chunks) repeats states, in order."""
     t = latents.shape[-2]
-    if n > t:
-        raise ValueError(f"cannot pick {n} states from a sequence of {t}")
     idx = torch.linspace(0, t - 1, n, device=latents.device).round().long()
     return latents.index_select(-2, idx)

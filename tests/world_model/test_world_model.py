@@ -109,8 +109,8 @@ def test_downsample_keeps_first_and_last_of_evenly_spaced_states():
     assert steps[0] == 0 and steps[-1] == 63
     gaps = steps.diff()
     assert gaps.min() >= 4 and gaps.max() <= 5
-    with pytest.raises(ValueError):
-        downsample(latents[:, :8], 16)
+    short = downsample(latents[:, :10], 16)[0, :, 0]  # a 10-step chunk: every state, some twice, in order
+    assert short[0] == 0 and short[-1] == 9 and set(short.tolist()) == set(range(10)) and (short.diff() >= 0).all()
 
 
 def test_decode_gives_uint8_images_per_camera():
