@@ -55,7 +55,9 @@ class OpenpiProxy:
         self.expects: Expects = target.expects
 
     # ------------------------------------------------------------ HTTP before the upgrade
-    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+    async def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        """/healthz; then, before the upgrade, 401 for a wrong key and 503 while no upstream answers
+        (openpi's client raises websockets.InvalidStatus, which names the status)."""
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if self.api_key is not None:
@@ -64,6 +66,10 @@ class OpenpiProxy:
                                                                                       self.api_key.encode()):
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED,
                                           "missing or wrong API key (Authorization: Api-Key <key>)\n")
+        try:
+            await self.upstream.metadata()
+        except UpstreamUnavailable as e:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, f"forewarn openpi-proxy: {e}\n")
         return None
 
     # ------------------------------------------------------------ one robot connection

@@ -110,6 +110,9 @@ def test_upstream_killed_mid_episode_gives_an_error_frame_not_a_hang_and_the_pro
             broker.infer(robot_observation(env, "grasp", "serve the cup"))
         assert time.monotonic() - t0 < 10 and "no openpi policy server answers" in str(e.value)
         assert httpx.get(f"http://127.0.0.1:{proxy.port}/healthz").status_code == 200
+        with pytest.raises(websockets.InvalidStatus) as refused:  # a robot connecting now: 503, not a hang
+            robot(proxy)
+        assert refused.value.response.status_code == 503
         upstream.start()  # back on the same port: a new robot connection is served again
         answer = robot(proxy).infer(robot_observation(env, "grasp", "serve the cup"))
         assert answer["actions"].shape == (64, 8) and answer["forewarn"]["fallback"] is False, answer["forewarn"]

@@ -1,0 +1,191 @@
+"""`forewarn openpi-proxy`: its own overhead, and N chunks over parallel upstream connections.
+
+Overhead: openpi's WebsocketClientPolicy (the robot) -> the proxy (this process, steering with a bundle
+in process) -> the simulator's base policy under openpi-server (a child process). Per infer, the robot's
+round trip less the proxy's `upstream_ms` (the N upstream calls, their decoding included) and
+`steer_ms`: what the proxy itself adds (decoding the observation, the key map and resizing, stacking the
+chunks, encoding the answer, the robot's websocket hop). Baseline in the same run: the robot's round
+trip straight to the upstream for one chunk.
+
+Parallel upstream: wall time of N chunks for one observation over 1 connection to 1 server (baseline),
+several connections to 1 server, and several servers, for two upstreams: the simulator's policy (CPU
+work on this host) and a policy that sleeps its infer time (a GPU server elsewhere: the wait is not
+this host's CPU). Prints medians and ratios; writes bench/results/openpi_proxy.{md,json}.
+
+    python -m bench.openpi_proxy --bundle bundles/cup"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from openpi_client.base_policy import BasePolicy
+
+from bench.harness import REPO
+from bench.openpi_harness import SimPolicyProcess, openpi_server, proxy_thread
+
+
+class Sleeper(BasePolicy):
+    """An upstream whose infer waits `ms` (a GPU policy on another host) and answers a [64, 8] chunk."""
+
+    def __init__(self, ms: float):
+        self.s = ms / 1000
+
+    def infer(self, obs: dict) -> dict:
+        time.sleep(self.s)
+        return {"actions": np.zeros((64, 8), np.float32)}
+
+
+def pct(values, q) -> float:
+    return float(np.percentile(values, q))
+
+
+def overhead(bundle: str, samples: int, k: int, repeats: int, image: int) -> dict:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from service.openpi.keymap import KeyMap
+    from service.openpi.proxy import OpenpiProxy
+    from service.openpi.steering import open_target
+    from service.openpi.upstream import Upstream
+    from sim.env import TabletopEnv
+    from sim.openpi_policy import robot_observation
+
+    env = TabletopEnv("cup")
+    env.reset(0)
+    obs = robot_observation(env, "grasp", "pick up the cup by its handle")
+    if image != 64:  # an openpi camera frame (LIBERO: 224x224); the proxy squares it to the bundle's 64
+        for key in ("observation/image", "observation/wrist_image"):
+            obs[key] = np.ascontiguousarray(np.repeat(np.repeat(obs[key], image // 64 + 1, 0), image // 64 + 1, 1)
+                                            [:image, :image])
+    upstream = SimPolicyProcess("cup").start()
+    target = open_target(f"bundle:{bundle}")
+    proxy = OpenpiProxy(Upstream([upstream.url], 1), target, KeyMap.load("libero", target.expects.cameras),
+                        samples=samples, k=k, deadline_ms=600000)
+    server = proxy_thread(proxy).start()
+    try:
+        direct, robot = WebsocketClientPolicy(upstream.url), WebsocketClientPolicy(server.url)
+        straight, own, reported = [], [], []
+        robot.infer(obs)  # warm-up
+        for _ in range(repeats):
+            t = time.perf_counter()
+            direct.infer(obs)
+            straight.append((time.perf_counter() - t) * 1e3)
+            t = time.perf_counter()
+            answer = robot.infer(obs)
+            total = (time.perf_counter() - t) * 1e3
+            timing = answer["server_timing"]
+            own.append(total - timing["upstream_ms"] - timing["steer_ms"])
+            reported.append(timing["proxy_ms"])
+        return {"image": image, "samples": samples, "k": k, "repeats": repeats,
+                "direct_one_chunk_ms": {"p50": statistics.median(straight), "p95": pct(straight, 95)},
+                "overhead_ms": {"p50": statistics.median(own), "p95": pct(own, 95)},
+                "proxy_ms_reported": {"p50": statistics.median(reported), "p95": pct(reported, 95)}}
+    finally:
+        server.stop()
+        target.close()
+        upstream.kill()
+        env.close()
+
+
+def gather_times(urls: list[str], connections: int, frame: bytes, samples: int, repeats: int) -> list[float]:
+    from service.openpi.upstream import Upstream
+
+    async def run() -> list[float]:
+        up = Upstream(urls, connections, timeout_s=60)
+        await up.metadata()
+        out = []
+        for _ in range(repeats + 1):
+            t = time.perf_counter()
+            answers = await up.sample(frame, samples)
+            out.append((time.perf_counter() - t) * 1e3)
+            assert len(answers) == samples
+        await up.close()
+        return out[1:]
+
+    return asyncio.run(run())
+
+
+def parallel(samples: int, repeats: int, layouts: list[tuple[int, int]], sleep_ms: float) -> list[dict]:
+    from forewarn_client import codec
+
+    from sim.env import TabletopEnv
+    from sim.openpi_policy import robot_observation
+
+    env = TabletopEnv("cup")
+    env.reset(0)
+    frame = codec.encode_msgpack(robot_observation(env, "grasp", "pick up the cup by its handle"))
+    env.close()
+    rows = []
+    most = max(s for s, _ in layouts)
+    for kind in ("sim policy (CPU here)", f"sleeping policy ({sleep_ms:g} ms, elsewhere)"):
+        if kind.startswith("sim"):
+            procs = [SimPolicyProcess("cup", seed=i).start() for i in range(most)]
+            urls, stop = [p.url for p in procs], lambda ps=procs: [p.kill() for p in ps]
+        else:
+            threads = [openpi_server(Sleeper(sleep_ms)).start() for _ in range(most)]
+            urls, stop = [t.url for t in threads], lambda ts=threads: [t.stop() for t in ts]
+        try:
+            base = None
+            for servers, conns in layouts:
+                times = gather_times(urls[:servers], conns, frame, samples, repeats)
+                med = statistics.median(times)
+                base = base or med
+                rows.append({"upstream": kind, "servers": servers, "connections": conns, "samples": samples,
+                             "p50_ms": med, "p95_ms": pct(times, 95), "speedup": base / med})
+        finally:
+            stop()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.openpi_proxy", description=__doc__.splitlines()[0])
+    p.add_argument("--bundle", default="bundles/cup", help="a bundle directory, or tiny (random weights: the steering "
+                   "time is subtracted from the overhead anyway)")
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--k", type=int, default=6)
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--gather-repeats", type=int, default=5)
+    p.add_argument("--sleep-ms", type=float, default=20.0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    bundle = args.bundle
+    if bundle == "tiny":
+        from models.bundle import make_tiny_bundle
+
+        bundle = str(make_tiny_bundle(Path(tempfile.mkdtemp(prefix="forewarn-tiny-")) / "tiny"))
+    over = [overhead(bundle, args.samples, args.k, args.repeats, image) for image in (64, 224)]
+    layouts = [(1, 1), (1, 4), (2, 1), (4, 1)]
+    par = parallel(args.samples, args.gather_repeats, layouts, args.sleep_ms)
+    lines = ["# forewarn openpi-proxy", "", f"`python -m bench.openpi_proxy --bundle {args.bundle}` (2-core CPU, "
+             f"N={args.samples} -> K={args.k}, {args.repeats} infers per row)", "",
+             "| observation images | the proxy's own overhead p50 / p95 ms | proxy_ms it reports p50 | "
+             "baseline: one chunk straight from the upstream p50 ms |", "| --- | --- | --- | --- |"]
+    for o in over:
+        lines.append(f"| {o['image']}x{o['image']} | {o['overhead_ms']['p50']:.2f} / {o['overhead_ms']['p95']:.2f} | "
+                     f"{o['proxy_ms_reported']['p50']:.2f} | {o['direct_one_chunk_ms']['p50']:.2f} |")
+    lines += ["", f"N={args.samples} chunks for one observation ({args.gather_repeats} rounds per row):", "",
+              "| upstream | servers x connections | p50 ms | p95 ms | speedup vs 1 x 1 |",
+              "| --- | --- | --- | --- | --- |"]
+    for r in par:
+        lines.append(f"| {r['upstream']} | {r['servers']} x {r['connections']} | {r['p50_ms']:.0f} | "
+                     f"{r['p95_ms']:.0f} | {r['speedup']:.2f}x |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "openpi_proxy.md").write_text(text)
+    (args.out / "openpi_proxy.json").write_text(json.dumps({"overhead": over, "parallel": par}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
