@@ -7,7 +7,8 @@
                              every file;
                              storage_dtype "float16" when halved (`forewarn bundle half`)
     world_model.safetensors  + world_model.json
-    projector.safetensors    latent_dim -> LM hidden
+    projector.safetensors    latent_dim -> LM hidden, per state; optionally the readout token's
+                             outcome probe and class embeddings (models/projector.py)
     adapter/                 the narrator LoRA (a standard peft adapter directory)
     verifier_adapter/        the verifier LoRA (optional: the verifier may be the narrator, the bare
                              backbone, or an OpenAI-compatible endpoint)
@@ -69,6 +70,13 @@ def _halve(path: Path) -> None:
         meta = f.metadata()
         state = {k: f.get_tensor(k) for k in f.keys()}
     save_file({k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}, str(path), metadata=meta)
+
+
+def _same_tensors(a: Path, b: Path) -> bool:
+    """Two safetensors files hold the same tensors (their bytes may differ in metadata)."""
+    with safe_open(str(a), "pt") as fa, safe_open(str(b), "pt") as fb:
+        return set(fa.keys()) == set(fb.keys()) and all(torch.equal(fa.get_tensor(k), fb.get_tensor(k))
+                                                        for k in fa.keys())
 
 
 def _scratch(out_dir: Path) -> Path:
@@ -172,6 +180,33 @@ class Bundle:
         manifest["lm"]["verifier_adapter"] = VERIFIER_DIR
         manifest["verifier"] = trained_spec(meta, choice_method).to_json()
         manifest["created"] = datetime.now(UTC).isoformat(timespec="seconds")
+        return _seal(tmp, manifest, out_dir)
+
+    @staticmethod
+    def with_narrator(src: Path, narrator_bundle: Path, out_dir: Path) -> Path:
+        """A copy of bundle `src` whose narrator (LoRA adapter and projector, and the training record)
+        is that of `narrator_bundle` (`forewarn train-narrator` output), its verifiers kept. The narrator
+        must have been trained on the same world model and backbone, with the same narration prompt."""
+        src, narrator_bundle, out_dir = Path(src), Path(narrator_bundle), Path(out_dir)
+        ours, theirs = Bundle.read_manifest(src), Bundle.read_manifest(narrator_bundle)
+        if not _same_tensors(src / ours["world_model"]["weights"], narrator_bundle / theirs["world_model"]["weights"]):
+            raise BundleError(f"{narrator_bundle}: its narrator was trained on another world model than {src}'s")
+        for key in ("backbone", "n_latents"):
+            if ours["lm"][key] != theirs["lm"][key]:
+                raise BundleError(f"{narrator_bundle}: lm.{key} is {theirs['lm'][key]!r}, "
+                                  f"{src} has {ours['lm'][key]!r}")
+        for key in ("system", "narrate"):
+            if (ours["lm"].get("prompts") or {}).get(key) != (theirs["lm"].get("prompts") or {}).get(key):
+                raise BundleError(f"{narrator_bundle}: its narrator was trained with another {key!r} prompt")
+        tmp = _scratch(out_dir)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(ADAPTER_DIR, PROJECTOR_FILE, MANIFEST))
+        shutil.copytree(narrator_bundle / theirs["lm"]["adapter"], tmp / ADAPTER_DIR)
+        shutil.copy2(narrator_bundle / theirs["lm"]["projector"]["file"], tmp / PROJECTOR_FILE)
+        manifest = {**ours, "created": datetime.now(UTC).isoformat(timespec="seconds"),
+                    "lm": {**ours["lm"], "adapter": ADAPTER_DIR, "lora": theirs["lm"]["lora"],
+                           "projector": {**theirs["lm"]["projector"], "file": PROJECTOR_FILE}}}
+        if "training" in theirs:
+            manifest["training"] = theirs["training"]
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod

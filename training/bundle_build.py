@@ -175,12 +175,16 @@ def _adapter_with_prompts(adapter: Path, manifest: dict, out: Path) -> Path:
 
 def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int | None = None) -> dict:
     """Held-out narration accuracy of the bundle on its test episodes (as `forewarn eval narration`: the
-    simulator's outcome categories for its tasks, the nearest labelled narration for any other data)."""
+    simulator's outcome categories for its tasks, the nearest labelled narration for any other data),
+    and the latent probe's on the same windows, fitted on the train split: the narrator's ceiling."""
     from training.eval_narration import narration_report
 
-    report = narration_report(bundle_dir, data, max_episodes)
+    report = narration_report(bundle_dir, data, max_episodes, train_data=data)
     return {"metric": report["metric"], "windows": report["windows"], "imagined": report["imagined"]["gt_accuracy"],
             "oracle": report["oracle"]["gt_accuracy"], "per_category": report["imagined"]["per_category"],
+            "probe": {kind: {"gt_accuracy": report[kind]["probe"]["gt_accuracy"],
+                             "per_category": report[kind]["probe"]["per_category"]} for kind in ("imagined", "oracle")}
+            if "probe" in report["imagined"] else report["probe"],
             "examples": report["imagined"]["examples"][:4]}
 
 
@@ -242,6 +246,15 @@ def build(o: BuildOptions) -> dict:
     return report
 
 
+def _probe_line(acc: dict) -> str:
+    probe = acc["probe"]
+    if "imagined" not in probe:
+        return f"no latent probe ceiling: {probe['missing']}"
+    imagined = probe["imagined"]["gt_accuracy"]
+    return (f"latent probe ceiling (fitted on the train split): imagined {imagined:.3f}, posterior "
+            f"{probe['oracle']['gt_accuracy']:.3f}; narrator - imagined probe {acc['imagined'] - imagined:+.3f}")
+
+
 def summary(report: dict) -> str:
     wm, narr, acc = report["world_model"], report["narrator"], report["narration_accuracy"]
     lines = [f"bundle {report['bundle']} ({report['bundle_id']}, {report['sizes_mb']['bundle']} MB; "
@@ -251,6 +264,7 @@ def summary(report: dict) -> str:
              + ", ".join(f"{k} {v:.3g}" for k, v in narr["best"].items()) + f"; episodes {narr['episodes']}",
              f"held-out narration accuracy ({acc['metric']}, {acc['windows']} windows): imagined "
              f"{acc['imagined']:.3f}" + (f", oracle {acc['oracle']:.3f}" if "oracle" in acc else ""),
+             _probe_line(acc),
              f"verifier: {report['verifier'].get('kind')}",
              "stages (s): " + ", ".join(f"{k} {v}" for k, v in report["stage_seconds"].items())]
     return "\n".join(lines)

@@ -72,8 +72,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="a train-verifier adapter directory, or a train-cross-encoder verifier directory")
     sv.add_argument("--choice-method", choices=CHOICE_METHODS, default=TRAINED_CHOICE_METHOD,
                     help="how the verifier chooses: per-candidate judgement or multiple choice")
+    sn = sub.add_parser("set-narrator", help="replace the bundle's narrator (adapter and projector)")
+    sn.add_argument("--narrator", type=Path, required=True,
+                    help="a train-narrator bundle trained on this bundle's world model")
     half = sub.add_parser("half", help="store the bundle's tensors as float16")
-    for s in (sv, half):
+    for s in (sv, sn, half):
         s.add_argument("--bundle", type=Path, required=True, help="bundle directory to start from")
         s.add_argument("--out", type=Path, help="where to write the new bundle (default: replace --bundle)")
 
@@ -106,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
             Bundle.with_cross_encoder(args.bundle, args.verifier, out)
         elif args.action == "set-verifier":
             Bundle.with_verifier(args.bundle, args.verifier, out, args.choice_method)
+        elif args.action == "set-narrator":
+            Bundle.with_narrator(args.bundle, args.narrator, out)
         else:
             Bundle.halved(args.bundle, out)
     except BundleError as e:

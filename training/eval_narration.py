@@ -116,8 +116,14 @@ def narration_report(bundle_path: Path, data: Path, max_episodes: int | None = N
                    training.get("split_seed", training.get("seed", 0)), kind)
             probes = {} if probes is None else probes
             if key not in probes:
-                probes[key] = fit_ceiling_probe(b, fit_data, oracle=kind == "oracle")
+                try:
+                    probes[key] = fit_ceiling_probe(b, fit_data, oracle=kind == "oracle")
+                except ValueError as e:  # e.g. one outcome in the train split
+                    probes[key] = str(e)
             ceiling = probes[key]
+            if isinstance(ceiling, str):
+                out["probe"] = {"missing": ceiling}
+                continue
             ceiling.check_unseen(data_sha, [w.episode.name for w in ws])
             out[kind]["probe"] = {**_scores(ws, ceiling.predict(latents)), "weight_decay": ceiling.decay}
     return out

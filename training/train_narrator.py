@@ -168,8 +168,11 @@ def train(data: Path, world_model: Path, out: Path, verifier: Path | None = None
     lm = LatentLM.create(model, tokenizer, wm.latent_dim, adapters=("narrator",), lora=LoraSettings(), prompts=prompts)
     probe = None
     if readout:  # the outcome probe the readout token carries, fitted on the train split (val picks its decay)
-        probe = fit_probe(train_set.latents, train_set.categories, val_set.latents, val_set.categories)
-        print(f"readout probe: {len(probe.classes)} classes, weight decay {probe.decay:g}", flush=True)
+        try:
+            probe = fit_probe(train_set.latents, train_set.categories, val_set.latents, val_set.categories)
+            print(f"readout probe: {len(probe.classes)} classes, weight decay {probe.decay:g}", flush=True)
+        except ValueError as e:  # one outcome in the train split: nothing to read out
+            print(f"no readout token: {e}", file=sys.stderr)
     lm.projector = training_projector(lm, train_set, probe, state_dropout)
     lora_params = [p for n, p in lm.model.named_parameters() if p.requires_grad]
     projector_params = [p for p in lm.projector.parameters() if p.requires_grad]  # not the frozen probe

@@ -121,6 +121,37 @@ def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp
     assert not (tmp_path / "refused").exists()
 
 
+def test_set_narrator_swaps_the_narrator_and_keeps_the_verifier(tiny_bundle, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from models.projector import LatentProjector
+    from service.cli import main as forewarn
+
+    narrated = shutil.copytree(tiny_bundle, tmp_path / "narrated")  # another narrator, with a readout token
+    old = Bundle.load(tiny_bundle, device="cpu")
+    torch.manual_seed(3)
+    proj = LatentProjector(old.world_model.latent_dim, old.lm.hidden, old.lm.n_latents, n_classes=3)
+    torch.nn.init.normal_(proj.classes)
+    save_file(proj.tensors(), str(narrated / "projector.safetensors"))
+    _rehash(narrated)
+    out = tmp_path / "swapped"
+    assert forewarn(["bundle", "set-narrator", "--bundle", str(tiny_bundle), "--narrator", str(narrated),
+                     "--out", str(out)]) == 0
+    new, theirs = Bundle.load(out, device="cpu"), Bundle.load(narrated, device="cpu")
+    assert new.lm.projector.n_classes == 3
+    latents = torch.randn(2, 16, old.world_model.latent_dim)
+    assert new.narrator.narrate(latents, max_new_tokens=6) == theirs.narrator.narrate(latents, max_new_tokens=6)
+    task, narrations = "pick up the cup", ["it lifts the cup", "it drops the cup"]
+    torch.testing.assert_close(new.verifier.judge(task, narrations), old.verifier.judge(task, narrations))
+    # a narrator of another world model would read latents it never saw
+    weights = load_file(str(narrated / WEIGHTS_FILE))
+    save_file({k: v + 1 for k, v in weights.items()}, str(narrated / WEIGHTS_FILE))
+    _rehash(narrated)
+    with pytest.raises(BundleError, match="another world model"):
+        Bundle.with_narrator(tiny_bundle, narrated, tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()
+
+
 def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_bundle, tmp_path):
     from safetensors import safe_open
 

@@ -58,6 +58,8 @@ def test_build_writes_a_bundle_for_the_datasets_cameras_and_a_report(built):
     test_windows = len(manifest["training"]["split"]["test"])
     assert accuracy["metric"] == "nearest label" and accuracy["windows"] == test_windows >= 1
     assert 0.0 <= accuracy["imagined"] <= 1.0
+    # a user's bundle gets the same diagnosis (here its few train windows hold one outcome: it says so)
+    assert accuracy["probe"] == {"missing": "probe: the train split has 1 outcome category; it needs two or more"}
     assert report["sizes_mb"]["bundle"] > 0 and set(report["stage_seconds"]) == {
         "import", "labels", "world model", "narrator", "narration accuracy"}
 
