@@ -643,13 +643,28 @@ components:
           title: Score
           type: number
         p_success:
-          description: the failure monitor's probability that this plan fulfils the task
+          description: 'the failure monitor''s probability that this plan fulfils the task: its lowest
+            over the requirements'
           title: P Success
           type: number
         ok:
           description: p_success >= abstain_threshold
           title: Ok
           type: boolean
+        requirements:
+          description: the requirements the verifier checked, in the task's own words (one clause each;
+            the whole task when it reads the task whole)
+          items:
+            type: string
+          title: Requirements
+          type: array
+        violated:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the requirement judged violated (the lowest-scored one) when ok is false, else
+            null
+          title: Violated
         latents:
           anyOf:
           - description: '[n_states, D] float32'
@@ -667,6 +682,8 @@ components:
       - score
       - p_success
       - ok
+      - requirements
+      - violated
       title: Candidate
       type: object
     Timings:
@@ -795,10 +812,26 @@ components:
         narration:
           title: Narration
           type: string
+        requirements:
+          description: the requirements the verifier checked, in the task's own words (one clause each;
+            the whole task when it reads the task whole)
+          items:
+            type: string
+          title: Requirements
+          type: array
+        violated:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: the requirement judged violated (the lowest-scored one) when ok is false, else
+            null
+          title: Violated
       required:
       - ok
       - p_success
       - narration
+      - requirements
+      - violated
       title: VerifyResult
       type: object
     VerifyResponse:

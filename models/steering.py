@@ -19,7 +19,7 @@ import torch
 from models.aggregate import aggregate_plans
 from models.bundle import Bundle
 from models.options import DEFAULT_K, DEFAULT_OPTIONS, STAGES, SteerOptions
-from models.verifiers import MAX_OPTIONS, Verifier, choice_from_judgement
+from models.verifiers import MAX_OPTIONS, Checked, Verifier, choice_from_judgement
 from models.world_model import WorldModel, downsample
 
 QUERY_KINDS = ("steer", "narrate", "verify")
@@ -53,6 +53,8 @@ class Candidate:
     p_success: float
     ok: bool  # p_success >= the threshold
     latents: np.ndarray  # [n_latents, D]: what the narrator read
+    requirements: list[str] = field(default_factory=list)  # what the verifier checked, in the task's words
+    violated: str | None = None  # the requirement judged violated (when not ok)
 
 
 @dataclass
@@ -82,6 +84,8 @@ class Verdict:
     ok: bool
     p_success: float
     narration: str
+    requirements: list[str] = field(default_factory=list)
+    violated: str | None = None
 
 
 @dataclass
@@ -122,18 +126,19 @@ def _narrate(bundle: Bundle, latents: torch.Tensor, options: SteerOptions) -> li
     return out
 
 
-def _judge(verifier: Verifier, items: Sequence[tuple[str, list[str]]]) -> list[torch.Tensor]:
-    """A judge item takes at most MAX_OPTIONS narrations; longer ones are split into several items of
+def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]]) -> list[Checked]:
+    """A check item takes at most MAX_OPTIONS narrations; longer ones are split into several items of
     one batched call and put back together."""
     parts, sizes = [], []
     for task, narrations in items:
         chunks = [narrations[s:s + MAX_OPTIONS] for s in range(0, len(narrations), MAX_OPTIONS)]
         parts += [(task, c) for c in chunks]
         sizes.append(len(chunks))
-    flat = verifier.judge_many(parts) if parts else []
+    flat = verifier.check_many(parts) if parts else []
     out, offset = [], 0
     for size in sizes:
-        out.append(torch.cat(flat[offset:offset + size]))
+        done = flat[offset:offset + size]
+        out.append(Checked(done[0].requirements, torch.cat([c.p for c in done])))
         offset += size
     return out
 
@@ -179,8 +184,9 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    p_success = dict(zip(judged, _judge(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
-                         strict=True)) if judged else {}
+    checked = dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
+                       strict=True)) if judged else {}
+    p_success = {i: c.p_success for i, c in checked.items()}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
         scores = {i: choice_from_judgement(p_success[i]) for i in steer}
     else:
@@ -194,18 +200,21 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     threshold = options.abstain_threshold
     out = []
     for i, q in enumerate(queries):
+        if q.kind == "narrate":
+            out.append(Narrated(narrations[i], list(latents[i].numpy()), stage[i]))
+            continue
+        p, checks, violated = p_success[i].float().tolist(), list(checked[i].requirements), \
+            checked[i].violated(threshold)
         if q.kind == "steer":
-            score, p = scores[i].float().numpy(), p_success[i].float().numpy()
-            candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), float(p[c]),
-                                    bool(p[c] >= threshold), latents[i][c].numpy()) for c in range(len(cands[i]))]
+            score = scores[i].float().numpy()
+            candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), p[c],
+                                    p[c] >= threshold, latents[i][c].numpy(), checks, violated[c])
+                          for c in range(len(cands[i]))]
             out.append(Decision(int(score.argmax()), candidates, not any(c.ok for c in candidates), threshold,
                                 stage[i]))
-        elif q.kind == "narrate":
-            out.append(Narrated(narrations[i], list(latents[i].numpy()), stage[i]))
         else:
-            out.append(Verified([Verdict(bool(p >= threshold), float(p), t)
-                                 for p, t in zip(p_success[i].float().tolist(), narrations[i], strict=True)],
-                                threshold, stage[i]))
+            out.append(Verified([Verdict(x >= threshold, x, t, checks, v)
+                                 for x, t, v in zip(p, narrations[i], violated, strict=True)], threshold, stage[i]))
     return out
 
 

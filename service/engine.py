@@ -255,7 +255,8 @@ class Engine:
                     "time": time.time(), "request_id": job.request_id, "transport": job.transport,
                     "task": job.request.task[:200], "chosen": res.chosen, "abstain": res.abstain,
                     "candidates": [{"narration": c.narration, "score": c.score, "p_success": c.p_success,
-                                    "size": len(c.members)} for c in res.candidates],
+                                    "size": len(c.members), "violated": c.violated} for c in res.candidates],
+                    "requirements": res.candidates[0].requirements if res.candidates else [],
                     "timings_ms": timings})
             self._finish(job, responses.document(job.request_id, res, getattr(job.request, "return_", None), timings,
                                                  len(jobs), candidates, self.spec.bundle_id))

@@ -10,7 +10,8 @@ from .schemas import ReturnFlags
 
 
 def _candidate(c: Candidate, flags: ReturnFlags) -> dict:
-    doc = {"members": c.members, "narration": c.narration, "score": c.score, "p_success": c.p_success, "ok": c.ok}
+    doc = {"members": c.members, "narration": c.narration, "score": c.score, "p_success": c.p_success, "ok": c.ok,
+           "requirements": c.requirements, "violated": c.violated}
     if flags.plans:
         doc["plan"] = c.plan
     if flags.latents:
@@ -26,7 +27,8 @@ def body(result: Decision | Narrated | Verified, flags: ReturnFlags | None) -> d
                 "threshold": result.threshold}
     if isinstance(result, Narrated):
         return {"narrations": result.narrations, **({"latents": result.latents} if flags.latents else {})}
-    return {"results": [{"ok": v.ok, "p_success": v.p_success, "narration": v.narration} for v in result.results],
+    return {"results": [{"ok": v.ok, "p_success": v.p_success, "narration": v.narration,
+                         "requirements": v.requirements, "violated": v.violated} for v in result.results],
             "threshold": result.threshold}
 
 

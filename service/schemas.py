@@ -206,13 +206,21 @@ class BatchInfo(BaseModel):
     candidates: int = Field(description="plans imagined and narrated in that batch")
 
 
+REQUIREMENTS_DOC = ("the requirements the verifier checked, in the task's own words (one clause each; the "
+                    "whole task when it reads the task whole)")
+VIOLATED_DOC = "the requirement judged violated (the lowest-scored one) when ok is false, else null"
+
+
 class Candidate(BaseModel):
     plan: Matrix | None = None
     members: list[int] = Field(description="indices of the input plans in this mode")
     narration: str
     score: float = Field(description="the verifier's choice probability")
-    p_success: float = Field(description="the failure monitor's probability that this plan fulfils the task")
+    p_success: float = Field(description="the failure monitor's probability that this plan fulfils the task: "
+                             "its lowest over the requirements")
     ok: bool = Field(description="p_success >= abstain_threshold")
+    requirements: list[str] = Field(description=REQUIREMENTS_DOC)
+    violated: str | None = Field(description=VIOLATED_DOC)
     latents: Latents | None = None
 
 
@@ -241,6 +249,8 @@ class VerifyResult(BaseModel):
     ok: bool
     p_success: float
     narration: str
+    requirements: list[str] = Field(description=REQUIREMENTS_DOC)
+    violated: str | None = Field(description=VIOLATED_DOC)
 
 
 class VerifyResponse(BaseModel):

@@ -49,34 +49,49 @@ def categories(obj: str) -> dict[str, str]:
     return json.loads(PAIRS_FILE.read_text())["objects"][obj]
 
 
-def sim_narrations(obj: str, canonical_only: bool = False) -> dict[str, list[str]]:
-    """Every phrasing the simulator uses for each of the object's categories (the first is canonical)."""
+def sim_texts(sim_task: str, category: str) -> list[str]:
+    """Every phrasing the simulator uses for one outcome category of a sim task (the first is canonical)."""
     import importlib
 
-    table = importlib.import_module(f"sim.tasks.{SIM_TASK[obj]}").NARRATIONS  # the simulated world's words
+    table = importlib.import_module(f"sim.tasks.{sim_task}").NARRATIONS  # the simulated world's words
+    return [t.format(**FILL, r=RELEASE_CM.get(category, 3)) for t in table[category]]
+
+
+def sim_narrations(obj: str, canonical_only: bool = False) -> dict[str, list[str]]:
+    """Every phrasing the simulator uses for each of the object's categories (the first is canonical)."""
     out = {}
     for role, cat in categories(obj).items():
-        texts = [t.format(**FILL, r=RELEASE_CM.get(cat, 3)) for t in table[cat]]
+        texts = sim_texts(SIM_TASK[obj], cat)
         out[role] = texts[:1] if canonical_only else texts
     return out
 
 
-def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: int = 4) -> dict[str, dict[str, list]]:
-    """The bundle's narrator's own words: its narrations of the imagined latents of the held-out test
-    windows of `data` (the split its training kept out), grouped by the category each narration
-    names (training.narration_categories), up to `per_role` distinct ones per role. Objects whose
-    two required behaviours the narrator never narrated there are left out; a missing clumsy failure
-    (the distractor) is the simulator's canonical one."""
+def narrated_by_category(bundle, data: Path) -> tuple[str, dict[str, dict[str, list[str]]]]:
+    """The bundle's narrator's own words: (the sim task of `data`, its distinct narrations of the imagined
+    latents of the held-out test windows of `data` (the split its training kept out), by phase and by
+    the outcome category each names (training.narration_categories))."""
     from training.narration_categories import narration_category
     from training.vqa import held_out_narrated
 
     test, texts = held_out_narrated(bundle, data)
     found: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
     for text, phase in zip(texts, test.phases, strict=True):
-        obj = PHASE_OBJECT.get((test.task, phase))
         category = narration_category(test.task, phase, text)
-        if obj in objects and text not in found[obj][category]:
-            found[obj][category].append(text)
+        if text not in found[phase][category]:
+            found[phase][category].append(text)
+    return test.task, found
+
+
+def narrator_narrations(bundle, data: Path, objects: Sequence[str], per_role: int = 4) -> dict[str, dict[str, list]]:
+    """narrated_by_category() per pair object and role, up to `per_role` distinct narrations per role.
+    Objects whose two required behaviours the narrator never narrated there are left out; a missing
+    clumsy failure (the distractor) is the simulator's canonical one."""
+    sim_task, narrated = narrated_by_category(bundle, data)
+    found: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for (task, phase), obj in PHASE_OBJECT.items():
+        if task == sim_task and obj in objects:
+            for category, texts in narrated.get(phase, {}).items():
+                found[obj][category] += texts
     out = {}
     for obj in objects:
         roles = {role: found[obj][cat][:per_role] for role, cat in categories(obj).items()}

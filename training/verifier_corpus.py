@@ -473,6 +473,24 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> T
         return Task(text, thing, obj, target, place, constraints, split)
 
 
+def written_clauses(things: Sequence[Thing]) -> set[str]:
+    """Every constraint clause the corpus can write about these things, all splits, every filler
+    (lower case): what a held-out description must not contain."""
+    import itertools
+
+    out = set()
+    for thing in things:
+        parts = {w for p in thing.parts for w in SYNONYMS.get(p.name, (p.name,))} | {p.name for p in thing.parts}
+        for phrasings in CONSTRAINTS.values():
+            for ph, obj, part, hazard, target in itertools.product(
+                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], TARGETS):
+                if "{h}" not in ph.text and hazard != HAZARDS[0].text:
+                    continue
+                out.add(ph.text.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid,
+                                       t=target).lower())
+    return out
+
+
 # ------------------------------------------------------------------------------------- paper's tasks
 
 PAPER_TASKS = {

@@ -3,44 +3,18 @@ it claims: a verifier that ignores the task cannot pass."""
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import torch
 
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
-from training.verifier_corpus import (
-    CONSTRAINTS,
-    GOALS_PICK,
-    GOALS_PLACE,
-    HAZARDS,
-    SYNONYMS,
-    TARGETS,
-    THINGS,
-    possessive,
-    sample_task,
-)
-
-
-def _corpus_clauses() -> set[str]:
-    """Every constraint clause the corpus can write about a cup or a fork, all splits, all fillers."""
-    clauses = set()
-    for thing in (THINGS["cup"], THINGS["fork"]):
-        parts = {w for p in thing.parts for w in SYNONYMS.get(p.name, (p.name,))} | {p.name for p in thing.parts}
-        for phrasings in CONSTRAINTS.values():
-            for ph, obj, part, hazard, target in itertools.product(
-                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], TARGETS):
-                if "{h}" not in ph.text and hazard != HAZARDS[0].text:
-                    continue
-                clauses.add(ph.text.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid,
-                                           t=target).lower())
-    return clauses
+from training.verifier_corpus import GOALS_PICK, GOALS_PLACE, THINGS, sample_task, written_clauses
 
 
 def test_no_sensitivity_description_contains_a_clause_the_corpus_can_write():
     descriptions = [d.lower() for p in load_pairs() for d in (p.first, p.second)]
-    clauses = _corpus_clauses()
+    clauses = written_clauses([THINGS["cup"], THINGS["fork"]])
     assert len(clauses) > 1000
     hits = [(c, d) for d in descriptions for c in clauses if c in d]
     assert not hits, hits[:5]

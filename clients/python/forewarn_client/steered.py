@@ -54,6 +54,15 @@ class Decision:
     reply: dict = field(default_factory=dict)  # the /steer answer, when there was one
 
 
+def abstain_reason(reply: dict) -> str:
+    """Why the service abstained, with the requirement its best candidate was judged to violate (servers
+    that do not say which give the reason alone)."""
+    chosen = reply["candidates"][reply["chosen"]] if reply.get("candidates") else {}
+    violated = chosen.get("violated")
+    return "service abstained: no candidate fits the task" + (f" (best candidate violates: {violated!r})"
+                                                               if violated else "")
+
+
 class SteeredPolicy:
     """`image_size`: square the observation's camera frames (`square`) before sending them, for cameras
     that are not already at the bundle's image size (GET /info: observation.image_shape)."""
@@ -79,7 +88,7 @@ class SteeredPolicy:
         except (TransportError, ServerError) as e:
             return self._fall_back(plans, observation, f"service unavailable: {e}")
         if reply.get("abstain"):
-            return self._fall_back(plans, observation, "service abstained: no candidate fits the task", reply)
+            return self._fall_back(plans, observation, abstain_reason(reply), reply)
         return self._decide(Decision(np.asarray(reply["plan"], dtype=np.float32), "service", reply=reply))
 
     def _fall_back(self, plans: np.ndarray, observation: dict, reason: str, reply: dict | None = None) -> np.ndarray:

@@ -1,0 +1,79 @@
+"""The requirements of an instruction, one clause each, and the texts a verifier scores to check them;
+the sentences of a narration, each what one phase of the behaviour did.
+
+"Put the fork in the bowl. Handle only, and gently please." states a goal and two requirements. A
+verifier that reads the instruction whole can weigh one requirement and miss the other; checked one at
+a time, each requirement is read in the context of the goal ("Put the fork in the bowl. gently
+please"), and a behaviour fulfils the instruction only when it fulfils every one (the lowest score).
+
+Clauses are cut at sentence punctuation, commas and "and" / "but" (never at "or", whose second part
+belongs to the negation before it: "without touching the handle or letting it tip"); a short noun phrase
+after "and" stays with the clause before it ("avoid the handle and the rim"). The goal is the first
+clause that names an action (GOAL_VERBS), else the first clause.
+
+A narration of several phases ("The robot grasps the fork by the handle ... The robot releases it high
+above the bowl ...") is checked sentence by sentence, as the verifier was trained: a requirement on the
+grasp is decided by the grasp's sentence, one on the release by the release's (a sentence about another
+phase does not break it), so a behaviour fulfils a requirement when every sentence does."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+NARRATION_SENTENCE = re.compile(r"(?<=[.!?])\s+(?=[A-Z])")
+SENTENCE = re.compile(r"\s*[.;:!?]+\s*|\s*,\s*|\s+(?=\b(?:and|but)\b)", re.IGNORECASE)
+LEADING_JOIN = re.compile(r"^(?:and|but|so|then)\b\s*", re.IGNORECASE)
+# "and the rim": a piece after "and"/"but" that starts so and is shorter than NOUN_PHRASE_WORDS words
+NOUN_PHRASE = re.compile(r"^(?:the|its|a|an|their|his|her|my|your)\b", re.IGNORECASE)
+NOUN_PHRASE_WORDS = 4
+GOAL_VERBS = frozenset(
+    "bring carry drop fetch get give grab grasp grip hand hold hook lift lower move pick pinch place put raise "
+    "relocate set take transfer".split())
+
+
+@dataclass(frozen=True)
+class Requirements:
+    """`clauses`: what the instruction asks, in its own words (the goal among them); `texts`: per
+    clause, what the verifier scores against a narration (the goal alone, or the goal with the clause)."""
+
+    clauses: tuple[str, ...]
+    texts: tuple[str, ...]
+
+
+def clauses(task: str) -> list[str]:
+    """The instruction's clauses, in order, without joining words or punctuation."""
+    out: list[str] = []
+    for piece in SENTENCE.split(task.strip()):
+        joined = bool(re.match(r"(?:and|but)\b", piece, re.IGNORECASE))
+        piece = LEADING_JOIN.sub("", piece).strip()
+        if not piece:
+            continue
+        if joined and out and NOUN_PHRASE.match(piece) and len(piece.split()) < NOUN_PHRASE_WORDS:
+            out[-1] = f"{out[-1]} and {piece}"
+        else:
+            out.append(piece)
+    return out or [task.strip()]
+
+
+def _goal(parts: list[str]) -> int:
+    for i, part in enumerate(parts):
+        if GOAL_VERBS & set(re.findall(r"[a-z]+", part.lower())):
+            return i
+    return 0
+
+
+def split(task: str) -> Requirements:
+    """One requirement per clause; an instruction of one clause is its own only requirement."""
+    parts = clauses(task)
+    if len(parts) == 1:
+        return Requirements((task.strip(),), (task.strip(),))
+    g = _goal(parts)
+    goal = parts[g]
+    texts = tuple(goal if i == g else f"{part}. {goal}" if i < g else f"{goal}. {part}" for i, part in enumerate(parts))
+    return Requirements(tuple(parts), texts)
+
+
+def sentences(narration: str) -> list[str]:
+    """The narration's sentences (one, for the narration of one phase)."""
+    return [x for x in NARRATION_SENTENCE.split(narration.strip()) if x] or [narration.strip()]
