@@ -151,6 +151,8 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     torch.manual_seed(seed)
     splits = dataset_splits(load_episodes(data), split_seed)
     train_eps, val_eps = splits["train"], splits["val"] or splits["train"]
+    if seq_len is None:  # short episodes (a 10 Hz arm's few seconds): windows as long as the shortest one
+        tc.seq_len = min(tc.seq_len, *(len(e) for e in train_eps + val_eps))
     first = train_eps[0]
     info = dataset_info(data)
     image_size = next(iter(first.images.values())).shape[1]
@@ -212,7 +214,8 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     errors = open_loop_errors(model, val_eps, min(tc.seq_len, min(len(e) for e in val_eps)))
     plot_open_loop(errors, out / "open_loop.png")
     plot_curve(history, out / "validation_curve.png")
-    report = {"preset": preset, "steps": tc.steps, "steps_run": history[-1]["step"] if history else start_step,
+    report = {"preset": preset, "steps": tc.steps, "seq_len": tc.seq_len,
+              "steps_run": history[-1]["step"] if history else start_step,
               "stopped": stopped, "best": best, "train_episodes": len(train_eps), "val_episodes": len(splits["val"]),
               "split": {"seed": split_seed, **{k: [e.name for e in v] for k, v in splits.items() if k != "test"}},
               "dataset": info.get("env_args", {}), "history": history, "open_loop": errors,
@@ -232,7 +235,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="small")
     p.add_argument("--steps", type=int, help="gradient steps (default: the preset's)")
     p.add_argument("--batch", type=int, help="windows per batch (default: the preset's)")
-    p.add_argument("--seq-len", type=int, help="window length (default 64)")
+    p.add_argument("--seq-len", type=int, help="window length (default 64, or the shortest episode's length)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
     p.add_argument("--split-seed", type=int, default=0,
                    help="seed of the dataset's train/val/test episode split (the narrator must use the same)")

@@ -1,0 +1,63 @@
+"""What happened, read from the simulator's state: the narration of each executed plan (the labels the
+recorder writes) and whether an episode met a task description (what the closed loop scores)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from examples.so101.env import SimState
+
+TRAINING_TASK = "place the block on the goal"
+LOW, HIGH = 0.05, 0.10  # m the block rose: at most LOW is carried low, above HIGH is lifted high
+LIFTED_HIGH = 0.08  # a plan that lifts the block past this is on its way high (it rises 1 cm a step)
+# description -> (the episode's states -> success); the first is the task the demonstrations were recorded for
+DESCRIPTIONS = {
+    TRAINING_TASK: lambda states: placed(states),
+    "keep the block low over the table and place it on the goal":
+        lambda states: placed(states) and max(s.rise for s in states) <= LOW,
+    "lift the block high to clear an obstacle, then place it on the goal":
+        lambda states: placed(states) and max(s.rise for s in states) > HIGH,
+}
+NARRATIONS = {
+    "approach": "The arm moves the open gripper over to the block.",
+    "away": "The empty gripper moves away from the block.",
+    "grasp": "The jaws close around the middle of the block.",
+    "push": "The jaws come down off centre and push the block across the table.",
+    "lowered": "The open jaws are lowered around the block.",
+    "lift_high": "The robot lifts the block high above the table.",
+    "lift": "The robot lifts the block a little way off the table.",
+    "carry_low": "The robot carries the block low, just above the table.",
+    "drop": "The jaws open in the air and the block falls onto the table.",
+    "place": "The robot sets the block down on the green goal and lets go.",
+}
+
+
+def placed(states: list[SimState]) -> bool:
+    """The package's success (info["succeed"]) at some step."""
+    return any(s.succeeded for s in states)
+
+
+def segment_category(states: list[SimState]) -> str:
+    """The outcome of one executed plan from the states at its start, after each of its steps."""
+    first, last = states[0], states[-1]
+    top = max(s.rise for s in states)
+    moved = float(np.linalg.norm(last.block[:2] - first.block[:2]))
+    if placed(states):
+        return "place"
+    if first.rise > 0.01 and last.rise < 0.005:
+        return "drop"
+    if top > 0.01:
+        return "carry_low" if top <= LOW else "lift_high" if top > LIFTED_HIGH else "lift"
+    if moved > 0.015:
+        return "push"
+    near = float(np.linalg.norm(last.grasp[:2] - last.block[:2])) < 0.02 and last.grasp[2] - last.block[2] < 0.03
+    if near:
+        return "grasp" if last.jaw_open < 0.5 else "lowered"
+    gap = [float(np.linalg.norm(s.grasp - s.block)) for s in (first, last)]
+    return "approach" if gap[1] < gap[0] else "away"
+
+
+def segment_label(states: list[SimState]) -> tuple[str, str]:
+    """(category, narration)."""
+    category = segment_category(states)
+    return category, NARRATIONS[category]

@@ -1,0 +1,81 @@
+"""The closed loop on the SO-101: at every decision the base policy samples N plans, SteeredPolicy asks
+`forewarn serve` which one fits the description (or takes the policy's first when the service cannot
+answer or abstains) and the arm executes it. `--base` runs the base policy alone (one sample, executed), the
+baseline the steered loop is compared with; both score each trial from the simulator's state.
+
+    forewarn serve --bundle bundles/so101                              # in another terminal
+    python -m examples.so101.run --server http://127.0.0.1:8000 --trials 20 \\
+        --description "keep the block low over the table and place it on the goal"
+
+The robot side needs only numpy, the client (clients/python) and the simulator, no torch."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from forewarn_client import Client, SteeredPolicy
+
+from examples.so101.env import MAX_STEPS, So101
+from examples.so101.outcomes import DESCRIPTIONS, TRAINING_TASK
+from examples.so101.policy import ModePolicy
+
+
+def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 8, seed: int = 1000,
+        image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0) -> dict:
+    """Success rate over `trials` episodes (seeds seed, seed + 1, ...: the same scenes for every
+    description and for the base policy); `server` None runs the base policy alone."""
+    if description not in DESCRIPTIONS:
+        raise ValueError(f"unknown description {description!r}; scored descriptions: {list(DESCRIPTIONS)}")
+    succeeded = DESCRIPTIONS[description]
+    env = So101(seed=seed, image_size=image_size, max_steps=max_steps)
+    policy = ModePolicy(env, seed=seed)
+    client = Client(server, timeout_s=timeout_s, retries=1) if server else None
+    steered = SteeredPolicy(lambda observation: policy.sample(samples), description, client) if client else None
+    results, modes, t0 = [], [], time.time()
+    try:
+        for trial in range(trials):
+            observation = env.reset()
+            policy.reset()
+            states, chosen = [env.state()], []
+            while not (env.ended or policy.done):
+                plan = steered(observation) if steered else policy.sample(1)[0]  # what it executes alone
+                chosen.append(policy.executed(plan))
+                _, trace = env.execute(plan, render=False)
+                states += trace[1:]
+                observation = env.observe() if steered else None  # the base policy reads the simulator
+            results.append(bool(succeeded(states)))
+            modes.append(chosen)
+            print(f"trial {trial}: {'success' if results[-1] else 'failure'} ({' '.join(chosen)})", flush=True)
+    finally:
+        env.close()
+        if client:
+            client.close()
+    return {"description": description, "steered": bool(server), "trials": trials, "successes": sum(results),
+            "success_rate": sum(results) / trials, "decisions": dict(steered.counts) if steered else None,
+            "modes": modes, "seconds": round(time.time() - t0, 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--server", help="the FOREWARN service's URL (leave out with --base)")
+    p.add_argument("--base", action="store_true", help="the base policy alone")
+    p.add_argument("--description", default=TRAINING_TASK, choices=list(DESCRIPTIONS))
+    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--samples", type=int, default=8, help="plans the base policy samples per decision")
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--out", help="write the result as JSON here")
+    args = p.parse_args(argv)
+    if args.base == bool(args.server):
+        p.error("give --server URL or --base")
+    result = run(None if args.base else args.server, args.description, args.trials, args.samples, args.seed)
+    print(json.dumps({k: v for k, v in result.items() if k != "modes"}))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
