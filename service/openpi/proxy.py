@@ -19,11 +19,12 @@ import http
 import logging
 import os
 import signal
+import sys
 import time
 
 import numpy as np
 import websockets
-from forewarn_client import codec
+from forewarn_client import ServerError, TransportError, codec
 from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
@@ -238,8 +239,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         proxy = build(args)
-    except (KeyMapError, ValueError) as e:
-        print(f"forewarn openpi-proxy: {e}")
+    except (ValueError, OSError, ServerError, TransportError) as e:  # a bad key map or target, a target down
+        print(f"forewarn openpi-proxy: {e}", file=sys.stderr)
         return 2
 
     async def main() -> None:
