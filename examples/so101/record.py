@@ -5,7 +5,9 @@ every executed plan computed from the simulator's state (labels.csv beside meta/
     python -m examples.so101.record --out data/so101 --episodes 120
 
 Each decision the base policy samples one plan (its mode drawn from the prior) and the robot executes
-it; an episode is a whole number of plans, so every labelled segment is one plan long."""
+it; an episode is a whole number of plans, so every labelled segment is one plan long. lerobot 0.6.1's
+own `LeRobotDataset(repo_id, root=...)` loads the folder (frames, vectors, task strings; checked once in
+the side environment of tests/lm/lerobot061/write_fixtures.py, not in CI)."""
 
 from __future__ import annotations
 
@@ -53,6 +55,16 @@ def record_episode(env: So101, policy: ModePolicy) -> tuple[dict, list[dict]]:
                          "category": category, "mode": mode})
     return ({"images": {c: np.stack(v) for c, v in images.items()}, "state": np.stack(states),
              "action": np.stack(actions)}, segments)
+
+
+def tasks_table(tasks: list[str]) -> pa.Table:
+    """meta/tasks.parquet as LeRobotDataset writes it: a pandas frame indexed by the task string (the
+    index recorded in the schema's pandas metadata, which lerobot reads back as the index)."""
+    columns = [{"name": n, "field_name": n, "pandas_type": t, "numpy_type": np_t, "metadata": None}
+               for n, t, np_t in (("task_index", "int64", "int64"), ("task", "unicode", "object"))]
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": tasks})
+    return table.replace_schema_metadata({"pandas": json.dumps({"index_columns": ["task"], "column_indexes": [],
+                                                                "columns": columns})})
 
 
 class LeRobotWriter:
@@ -107,7 +119,7 @@ class LeRobotWriter:
         meta = self.root / "meta"
         (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(self.episodes), meta / "episodes" / "chunk-000" / "file-000.parquet")
-        pq.write_table(pa.table({"task_index": [0], "task": [self.task]}), meta / "tasks.parquet")
+        pq.write_table(tasks_table([self.task]), meta / "tasks.parquet")
         camera = {"dtype": "video", "shape": [self.size, self.size, 3], "names": ["height", "width", "channels"],
                   "info": {"video.fps": self.fps, "video.codec": "h264", "video.pix_fmt": "yuv420p"}}
         scalar = {"shape": [1], "names": None}
