@@ -24,6 +24,7 @@ NARRATIONS = {
     "grasp": "The jaws close around the middle of the block.",
     "push": "The jaws come down off centre and push the block across the table.",
     "lowered": "The open jaws are lowered around the block.",
+    "blocked": "A jaw comes down on top of the block and the gripper cannot go lower.",
     "lift_high": "The robot lifts the block high above the table.",
     "lift": "The robot lifts the block a little way off the table.",
     "carry_low": "The robot carries the block low, just above the table.",
@@ -50,9 +51,11 @@ def segment_category(states: list[SimState]) -> str:
         return "carry_low" if top <= LOW else "lift_high" if top > LIFTED_HIGH else "lift"
     if moved > 0.015:
         return "push"
-    near = float(np.linalg.norm(last.grasp[:2] - last.block[:2])) < 0.02 and last.grasp[2] - last.block[2] < 0.03
-    if near:
-        return "grasp" if last.jaw_open < 0.5 else "lowered"
+    above = last.grasp[2] - last.block[2]  # the grasp point ends GRASP_HEIGHT (0.015 m) above a held block
+    if float(np.linalg.norm(last.grasp[:2] - last.block[:2])) < 0.02 and above < 0.04:
+        if last.jaw_open < 0.5:
+            return "grasp"
+        return "blocked" if above > 0.022 else "lowered"
     gap = [float(np.linalg.norm(s.grasp - s.block)) for s in (first, last)]
     return "approach" if gap[1] < gap[0] else "away"
 

@@ -3,8 +3,9 @@ learned policy is. Each plan it samples follows one mode for its `HORIZON` steps
 
   lift_high   grasp the block centred and lift it 0.13 m         (the package's own lift is 0.06 m)
   lift_low    grasp the block centred and lift it 0.035 m
-  off_centre  come down 12 mm to the left (+y) of the block's centre: the jaws push the block away
-              (to the right, 12 to 25 mm, the moving jaw sweeps the block in and the grasp still holds)
+  off_centre  aim 12 mm to the left (+y) of the block's centre: a jaw lands on top of the block, the
+              grasp fails, and a later plan that aims centred pushes the block instead (to the right,
+              12 to 25 mm, the moving jaw sweeps the block in and the grasp still holds)
   no_close    keep the jaws open: nothing is picked up, and a held block drops
 
 Modes are applied through what the controller is shown (the block shifted sideways while it aims, the

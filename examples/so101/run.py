@@ -17,9 +17,25 @@ import time
 
 from forewarn_client import Client, SteeredPolicy
 
-from examples.so101.env import MAX_STEPS, So101
+from examples.so101.env import MAX_STEPS, SimState, So101
 from examples.so101.outcomes import DESCRIPTIONS, TRAINING_TASK
 from examples.so101.policy import ModePolicy
+
+
+def episode(env: So101, policy: ModePolicy, choose, see: bool = True) -> tuple[list[SimState], list[str]]:
+    """One trial: `choose(observation)` returns the plan [T, 4] to execute, one of the policy's samples.
+    Returns the simulator's states (before the first step and after each) and the executed plans' modes.
+    Without `see` no camera is rendered after the first observation (the base policy reads the simulator)."""
+    observation = env.reset()
+    policy.reset()
+    states, chosen = [env.state()], []
+    while not (env.ended or policy.done):
+        plan = choose(observation)
+        chosen.append(policy.executed(plan))
+        _, trace = env.execute(plan, render=False)
+        states += trace[1:]
+        observation = env.observe() if see else None
+    return states, chosen
 
 
 def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 8, seed: int = 1000,
@@ -36,15 +52,8 @@ def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, 
     results, modes, t0 = [], [], time.time()
     try:
         for trial in range(trials):
-            observation = env.reset()
-            policy.reset()
-            states, chosen = [env.state()], []
-            while not (env.ended or policy.done):
-                plan = steered(observation) if steered else policy.sample(1)[0]  # what it executes alone
-                chosen.append(policy.executed(plan))
-                _, trace = env.execute(plan, render=False)
-                states += trace[1:]
-                observation = env.observe() if steered else None  # the base policy reads the simulator
+            states, chosen = episode(env, policy, steered or (lambda observation: policy.sample(1)[0]),
+                                     see=bool(steered))
             results.append(bool(succeeded(states)))
             modes.append(chosen)
             print(f"trial {trial}: {'success' if results[-1] else 'failure'} ({' '.join(chosen)})", flush=True)
