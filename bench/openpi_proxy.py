@@ -70,21 +70,25 @@ def overhead(bundle: str, samples: int, k: int, repeats: int, image: int) -> dic
     server = proxy_thread(proxy).start()
     try:
         direct, robot = WebsocketClientPolicy(upstream.url), WebsocketClientPolicy(server.url)
-        straight, own, reported = [], [], []
+        straight, hop, own, net, reported = [], [], [], [], []
         robot.infer(obs)  # warm-up
         for _ in range(repeats):
             t = time.perf_counter()
-            direct.infer(obs)
+            plain = direct.infer(obs)
             straight.append((time.perf_counter() - t) * 1e3)
+            hop.append(straight[-1] - plain["server_timing"]["infer_ms"])  # what the robot pays for any server
             t = time.perf_counter()
             answer = robot.infer(obs)
             total = (time.perf_counter() - t) * 1e3
             timing = answer["server_timing"]
             own.append(total - timing["upstream_ms"] - timing["steer_ms"])
+            net.append(own[-1] - hop[-1])
             reported.append(timing["proxy_ms"])
         return {"image": image, "samples": samples, "k": k, "repeats": repeats,
                 "direct_one_chunk_ms": {"p50": statistics.median(straight), "p95": pct(straight, 95)},
+                "robot_hop_ms": {"p50": statistics.median(hop), "p95": pct(hop, 95)},
                 "overhead_ms": {"p50": statistics.median(own), "p95": pct(own, 95)},
+                "overhead_beyond_the_robots_own_hop_ms": {"p50": statistics.median(net), "p95": pct(net, 95)},
                 "proxy_ms_reported": {"p50": statistics.median(reported), "p95": pct(reported, 95)}}
     finally:
         server.stop()
@@ -149,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                    "time is subtracted from the overhead anyway)")
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--k", type=int, default=6)
-    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=40)
     p.add_argument("--gather-repeats", type=int, default=5)
     p.add_argument("--sleep-ms", type=float, default=20.0)
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -168,11 +172,18 @@ def main(argv: list[str] | None = None) -> int:
     par = parallel(args.samples, args.gather_repeats, layouts, args.sleep_ms)
     lines = ["# forewarn openpi-proxy", "", f"`python -m bench.openpi_proxy --bundle {args.bundle}` (2-core CPU, "
              f"N={args.samples} -> K={args.k}, {args.repeats} infers per row)", "",
-             "| observation images | the proxy's own overhead p50 / p95 ms | proxy_ms it reports p50 | "
-             "baseline: one chunk straight from the upstream p50 ms |", "| --- | --- | --- | --- |"]
+             "The robot's round trip through the proxy less `upstream_ms` and `steer_ms` (all that is left, the "
+             "robot's own websocket hop and msgpack included); the same less the robot's hop to a plain openpi "
+             "server measured beside it (straight round trip less the server's `infer_ms`), which the robot pays "
+             "with or without the proxy; and the proxy's `proxy_ms` (decode, key map, stack, before encoding).", "",
+             "| observation images | left over p50 / p95 ms | beyond the robot's own hop p50 / p95 ms | "
+             "proxy_ms p50 | baseline: one chunk straight from the upstream p50 ms (its hop) |",
+             "| --- | --- | --- | --- | --- |"]
     for o in over:
+        n = o["overhead_beyond_the_robots_own_hop_ms"]
         lines.append(f"| {o['image']}x{o['image']} | {o['overhead_ms']['p50']:.2f} / {o['overhead_ms']['p95']:.2f} | "
-                     f"{o['proxy_ms_reported']['p50']:.2f} | {o['direct_one_chunk_ms']['p50']:.2f} |")
+                     f"{n['p50']:.2f} / {n['p95']:.2f} | {o['proxy_ms_reported']['p50']:.2f} | "
+                     f"{o['direct_one_chunk_ms']['p50']:.2f} ({o['robot_hop_ms']['p50']:.2f}) |")
     lines += ["", f"N={args.samples} chunks for one observation ({args.gather_repeats} rounds per row):", "",
               "| upstream | servers x connections | p50 ms | p95 ms | speedup vs 1 x 1 |",
               "| --- | --- | --- | --- | --- |"]
