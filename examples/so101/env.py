@@ -37,7 +37,6 @@ class SimState:
     goal: np.ndarray  # where the block centre should rest, (3,)
     rise: float  # block height above its resting height, m
     jaw_open: float  # 0 closed .. 1 open, read from the joint
-    carried: bool  # the block has been lifted above the package's carry height this episode
     succeeded: bool  # the package's info["succeed"]
 
 
@@ -65,7 +64,6 @@ class So101:
         self.max_steps = max_steps
         self.env = SO101PickPlaceGymEnv(seed=seed, random_block_position=True, action_scale=ACTION_SCALE)
         self._swap_model(_scene())
-        self.image_size = image_size
         self._renderer = mujoco.Renderer(self.env.model, height=image_size, width=image_size)
         self._marker = self.env.model.body("goal_marker").mocapid[0]
         self._seed = seed
@@ -121,7 +119,7 @@ class So101:
         block = e.data.sensor("block_pos").data.copy()
         jaw = ctrl_to_normalized(e.data.qpos[e._gripper_qpos_adr], e.model.actuator("gripper").ctrlrange)
         return SimState(grasp=e.ik_point_pos.copy(), block=block, goal=e.goal_pos, rise=float(block[2] - e._z_init),
-                        jaw_open=float(jaw), carried=bool(e._was_carried), succeeded=bool(e._is_success()))
+                        jaw_open=float(jaw), succeeded=bool(e._is_success()))
 
     def snapshot(self) -> tuple:
         """Everything the package's step changes: the simulator's state and the environment's IK target."""
