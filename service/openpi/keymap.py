@@ -115,9 +115,6 @@ class KeyMap:
             raise KeyMapError(f"key map: {path} is not JSON: {e}") from e
         return cls.from_doc(doc, bundle_cameras, default_task)
 
-    def keys(self) -> list[str]:
-        return [_name(c.key) for c in self.cameras] + [_name(k) for k in self.proprio]
-
     def apply(self, obs: Mapping, image_size: int, proprio_dim: int) -> tuple[dict, str]:
         """An openpi observation -> (steer observation {"images", "proprio"}, task)."""
         images = {c.name: _image(_get(obs, c.key, f"camera {c.name!r}"), c, image_size) for c in self.cameras}

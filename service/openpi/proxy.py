@@ -29,9 +29,10 @@ from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
 from models.options import DEFAULT_K
+from service.spec import ModelSpec
 
 from .keymap import PRESETS, KeyMap, KeyMapError
-from .steering import Expects, open_target
+from .steering import open_target
 from .upstream import Upstream, UpstreamError, UpstreamUnavailable
 
 log = logging.getLogger("forewarn.openpi.proxy")
@@ -53,7 +54,7 @@ class OpenpiProxy:
         self.upstream, self.target, self.keymap = upstream, target, keymap
         self.samples, self.k, self.deadline_ms, self.on_failure = samples, k, deadline_ms, on_failure
         self.api_key = api_key
-        self.expects: Expects = target.expects
+        self.expects: ModelSpec = target.expects
 
     # ------------------------------------------------------------ HTTP before the upgrade
     async def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:

@@ -7,19 +7,10 @@ from __future__ import annotations
 
 import asyncio
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Expects:
-    bundle_id: str
-    cameras: tuple[str, ...]
-    image_size: int
-    proprio_dim: int
-    horizon: int
-    action_dim: int
+from service.spec import ModelSpec
 
 
 class SteeringTimeout(Exception):
@@ -33,12 +24,9 @@ class InProcess:
     def __init__(self, directory: str, threshold: float | None = None):
         from models.bundle import Bundle
         from models.options import DEFAULT_OPTIONS, SteerOptions
-        from service.spec import ModelSpec
 
         self.bundle = Bundle.load_for_serving(directory)
-        spec = ModelSpec.from_bundle(self.bundle)
-        self.expects = Expects(spec.bundle_id, spec.cameras, spec.image_size, spec.proprio_dim, spec.horizon,
-                               spec.action_dim)
+        self.expects = ModelSpec.from_bundle(self.bundle)
         self.options = DEFAULT_OPTIONS if threshold is None else SteerOptions(abstain_threshold=threshold)
         self.name = f"bundle:{directory}"
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="forewarn-steer")
@@ -76,9 +64,10 @@ class Remote:
                                        retries=1)
             self.client.wait_for_servers(1, timeout_s)
         info = self.client.info()
-        obs, act = info["observation"], info["action"]
-        self.expects = Expects(info["bundle"]["id"], tuple(obs["cameras"]), int(obs["image_shape"][0]),
-                               int(obs["proprio_dim"]), int(act["horizon"]), int(act["dim"]))
+        obs, act, latent = info["observation"], info["action"], info["latent"]
+        self.expects = ModelSpec(info["bundle"]["id"], tuple(obs["cameras"]), int(obs["image_shape"][0]),
+                                 int(obs["proprio_dim"]), int(act["dim"]), int(act["horizon"]),
+                                 int(latent["n_states"]), int(latent["dim"]))
         self.name = target
 
     async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float) -> dict:

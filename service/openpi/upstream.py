@@ -68,7 +68,11 @@ class Upstream:
         return live
 
     async def metadata(self) -> dict:
-        """The first live upstream's metadata frame."""
+        """The first live upstream's metadata frame; without waiting for a sampling in progress unless
+        no connection is up."""
+        live = [s for s in self._slots if s.ws is not None]
+        if live:
+            return dict(live[0].metadata)
         async with self._lock:
             return dict((await self._live())[0].metadata)
 
