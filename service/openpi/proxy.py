@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 
 import numpy as np
 import websockets
@@ -94,6 +95,10 @@ class OpenpiProxy:
                 return
             except (Refused, UpstreamUnavailable) as e:
                 await self._refuse(ws, f"forewarn openpi-proxy: {e}")
+                return
+            except Exception:  # a bug of ours: the robot still gets openpi's error frame, with the traceback
+                log.exception("infer failed")
+                await self._refuse(ws, f"forewarn openpi-proxy: internal error\n{traceback.format_exc()}")
                 return
             try:
                 await ws.send(answer)

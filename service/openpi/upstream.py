@@ -53,7 +53,8 @@ class Upstream:
             ws = await asyncio.wait_for(connect(slot.url, compression=None, max_size=None,
                                                 additional_headers=self._headers, open_timeout=self.timeout_s),
                                         self.timeout_s)
-            slot.metadata = codec.decode_msgpack(await asyncio.wait_for(ws.recv(), self.timeout_s))
+            metadata = codec.decode_msgpack(await asyncio.wait_for(ws.recv(), self.timeout_s))
+            slot.metadata = metadata if isinstance(metadata, dict) else {"upstream": metadata}
             slot.ws = ws
         except (OSError, TimeoutError, websockets.WebSocketException, codec.CodecError) as e:
             log.warning("upstream %s: cannot connect: %s", slot.url, e)
