@@ -68,7 +68,7 @@ def markdown(rows: list[dict], source: str) -> str:
     head = ["### How the verifier reads an instruction (" + source + ", simulator phrasings)", "",
             "| reading | split | requirements: accuracy | cup | fork | " + " | ".join(requirements_eval.KINDS)
             + " | violations p < thr | fulfilling p >= thr | sensitivity flip rate |",
-            "|---" * (9 + len(requirements_eval.KINDS)) + "|"]
+            "|---" * (8 + len(requirements_eval.KINDS)) + "|"]
     return "\n".join(head + [_row(r) for r in rows]) + "\n"
 
 

@@ -126,7 +126,7 @@ def _narrate(bundle: Bundle, latents: torch.Tensor, options: SteerOptions) -> li
     return out
 
 
-def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]]) -> list[Checked]:
+def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]], threshold: float) -> list[Checked]:
     """A check item takes at most MAX_OPTIONS narrations; longer ones are split into several items of
     one batched call and put back together."""
     parts, sizes = [], []
@@ -134,11 +134,12 @@ def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]]) -> list[C
         chunks = [narrations[s:s + MAX_OPTIONS] for s in range(0, len(narrations), MAX_OPTIONS)]
         parts += [(task, c) for c in chunks]
         sizes.append(len(chunks))
-    flat = verifier.check_many(parts) if parts else []
+    flat = verifier.check_many(parts, threshold) if parts else []
     out, offset = [], 0
     for size in sizes:
         done = flat[offset:offset + size]
-        out.append(Checked(done[0].requirements, torch.cat([c.p for c in done])))
+        out.append(Checked(done[0].requirements, torch.cat([c.p_success for c in done]),
+                           [v for c in done for v in c.violated]))
         offset += size
     return out
 
@@ -184,8 +185,8 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    checked = dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged]),
-                       strict=True)) if judged else {}
+    checked = dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
+                                      options.abstain_threshold), strict=True)) if judged else {}
     p_success = {i: c.p_success for i, c in checked.items()}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
         scores = {i: choice_from_judgement(p_success[i]) for i in steer}
@@ -203,8 +204,7 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
         if q.kind == "narrate":
             out.append(Narrated(narrations[i], list(latents[i].numpy()), stage[i]))
             continue
-        p, checks, violated = p_success[i].float().tolist(), list(checked[i].requirements), \
-            checked[i].violated(threshold)
+        p, checks, violated = p_success[i].float().tolist(), list(checked[i].requirements), checked[i].violated
         if q.kind == "steer":
             score = scores[i].float().numpy()
             candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), p[c],

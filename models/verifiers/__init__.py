@@ -115,23 +115,13 @@ class VerifierContext:
 
 @dataclass(frozen=True)
 class Checked:
-    """A verifier's check of one (task, narrations) item, requirement by requirement: `requirements` in
-    the task's own words, `p` [K, R] each narration's p_success under each. A narration fulfils the task
-    when it fulfils every requirement, so its p_success is its lowest."""
+    """A verifier's check of one (task, narrations) item: `requirements` it checked, in the task's own
+    words (the task whole, or one clause each); per narration its p_success and the requirement judged
+    violated (None when p_success reaches the threshold the check was asked for)."""
 
     requirements: tuple[str, ...]
-    p: torch.Tensor
-
-    @property
-    def p_success(self) -> torch.Tensor:
-        return self.p.min(-1).values
-
-    def violated(self, threshold: float) -> list[str | None]:
-        """Per narration, the requirement judged violated (its lowest-scored one, when p_success is
-        below the threshold), else None."""
-        low = self.p.min(-1)
-        return [self.requirements[int(r)] if float(v) < threshold else None
-                for v, r in zip(low.values, low.indices, strict=True)]
+    p_success: torch.Tensor
+    violated: list[str | None]
 
 
 def choice_from_judgement(p_success: torch.Tensor) -> torch.Tensor:
@@ -153,11 +143,11 @@ class Verifier(Protocol):
     def judge_many(self, items: Items) -> list[torch.Tensor]:
         """Per (task, narrations): p_success of each narration under the task."""
 
-    def check_many(self, items: Items) -> list[Checked]:
-        """Per (task, narrations): the requirements checked and each narration's p_success under each. A
-        verifier that reads the task whole checks one requirement, the task."""
-        return [Checked((task.strip(),), p.unsqueeze(-1)) for (task, _), p in zip(items, self.judge_many(items),
-                                                                                  strict=True)]
+    def check_many(self, items: Items, threshold: float = 0.5) -> list[Checked]:
+        """Per (task, narrations): the requirements checked, p_success and what a narration below
+        `threshold` violates. A verifier that reads the task whole checks one requirement, the task."""
+        return [Checked((task.strip(),), p, [task.strip() if float(x) < threshold else None for x in p])
+                for (task, _), p in zip(items, self.judge_many(items), strict=True)]
 
     def choose(self, task: str, narrations: Sequence[str], calibrate: str | None = None) -> torch.Tensor:
         return self.choose_many([(task, narrations)], calibrate)[0]

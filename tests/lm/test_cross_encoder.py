@@ -65,3 +65,60 @@ def test_a_cross_encoder_trained_on_other_encoder_weights_is_refused(trained_dir
         Bundle.load(bundle_dir, device="cpu")
     with pytest.raises(ValueError, match="model.safetensors differ"):
         CrossEncoder.load(bundle_dir / BUNDLE_DIR)
+
+
+def test_an_instruction_splits_into_its_requirements_each_read_with_the_goal():
+    from models.verifiers.requirements import sentences, split
+
+    r = split("Put the fork in the bowl. Handle only, and gently please.")
+    assert r.clauses == ("Put the fork in the bowl", "Handle only", "gently please")
+    assert r.texts == ("Put the fork in the bowl", "Put the fork in the bowl. Handle only",
+                       "Put the fork in the bowl. gently please")
+    # the goal is the clause with an action, wherever it stands; "or" stays inside its negation
+    r = split("The handle is sticky with honey and the cup is brimming with tea: lift it without touching "
+              "the handle or letting it tip.")
+    assert r.clauses[-1] == "lift it without touching the handle or letting it tip"
+    assert r.texts[0] == "The handle is sticky with honey. lift it without touching the handle or letting it tip"
+    assert split("Lift the mug but avoid the handle and the rim.").clauses == (
+        "Lift the mug", "avoid the handle and the rim")
+    assert split("Pick up the cup by its handle.").clauses == ("Pick up the cup by its handle.",)
+    assert sentences("The robot grasps the fork by the handle. The robot releases it high above the bowl, "
+                     "about 18 cm up; it falls.") == ["The robot grasps the fork by the handle.",
+                                                      "The robot releases it high above the bowl, about 18 cm up; "
+                                                      "it falls."]
+
+
+def test_the_shipped_verifier_fails_a_behaviour_that_breaks_either_requirement_and_names_it():
+    """The issue's instruction: read whole, the handle pick released from high scores like the one placed
+    low; read by sentences (the default) or by clauses, it fails, on "gently please", and the tines pick
+    on "Handle only"."""
+    from pathlib import Path
+
+    from training.sensitivity import sim_texts
+
+    shipped = Path(__file__).resolve().parents[2] / "bundles" / "fork" / "verifier_cross_encoder"
+    task = "Put the fork in the bowl. Handle only, and gently please."
+    low, high, tines = (f"{sim_texts('fork', p)[0]} {sim_texts('fork', q)[0]}" for p, q in (
+        ("handle_pick", "placed_in_bowl"), ("handle_pick", "dropped_into_bowl"), ("tines_pick", "placed_in_bowl")))
+    model = CrossEncoder.load(shipped)
+    assert model.requirements == "sentences"
+    model.requirements = "whole"
+    whole = model.check_many([(task, [low, high, tines])])[0]
+    assert whole.p_success[1] >= 0.5 and whole.violated[1] is None
+    for reading in ("sentences", "clauses"):
+        model.requirements = reading
+        checked = model.check_many([(task, [low, high, tines])])[0]
+        assert checked.requirements == ("Put the fork in the bowl", "Handle only", "gently please")
+        torch.testing.assert_close(checked.p_success, model.judge(task, [low, high, tines]))
+        assert checked.violated == [None, "gently please", "Handle only"], reading
+    # a threshold nothing reaches: every narration gets the requirement it scores lowest under
+    assert all(model.check_many([(task, [low, high, tines])], threshold=1.01)[0].violated)
+
+
+def test_an_unknown_reading_is_refused_by_name(trained_dir, tiny_bundle, tmp_path):
+    out, _ = trained_dir
+    with pytest.raises(ValueError, match="requirements"):
+        CrossEncoder.load(out, requirements="sideways")
+    bundle_dir = Bundle.with_cross_encoder(tiny_bundle, out, tmp_path / "with_ce")
+    with pytest.raises(Exception, match="requirements"):
+        Bundle.load(bundle_dir, device="cpu", verifier={"kind": "cross_encoder", "requirements": "sideways"})

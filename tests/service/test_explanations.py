@@ -1,7 +1,7 @@
 """Every /steer and /verify answer says, per candidate, which requirements the verifier checked and which
 one it judged violated: over HTTP (JSON and msgpack), over zenoh, and in the dashboard's latest
 decisions. The server is real (uvicorn and a zenoh session on loopback) over the tiny bundle with the
-shipped cross-encoder (the real all-MiniLM-L6-v2 encoder) reading instructions clause by clause."""
+shipped cross-encoder (the real all-MiniLM-L6-v2 encoder) at its default reading."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ def explaining(tmp_path_factory, serve_app):
 
     path = make_tiny_bundle(tmp_path_factory.mktemp("explain") / "tiny")
     bundle = Bundle.load(path, device="cpu", verifier={
-        "kind": "cross_encoder", "choice_method": "judge", "requirements": "clauses",
+        "kind": "cross_encoder", "choice_method": "judge",
         "dir": str(REPO / "bundles" / "fork" / "verifier_cross_encoder")})
     zport = free_port()
     srv = serve_app(create_app(service_settings(zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"],

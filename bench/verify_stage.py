@@ -1,0 +1,108 @@
+"""The verify stage at K candidates, per reading of the cross-encoder (models/verifiers/cross_encoder.py
+REQUIREMENTS), measured in one run on the same requests: each is one request as the engine verifies it
+alone (check_many of one task and K narrations, the violated requirements named at the default
+threshold), beside today's stage (the task read whole, judge_many: no requirement named), the task
+drawn from the requirement items and the
+sensitivity pairs, the narrations the simulator's phrasings of one phase (a steer decision's
+candidates: grasp, pick or place) or of a whole Fork episode (a text /verify of two-sentence
+narrations). Readings are interleaved request by request, so a busy machine slows them alike. Writes
+bench/results/verify_stage.{json,md}.
+
+    python -m bench.verify_stage --cross-encoder bundles/fork/verifier_cross_encoder --k 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from models.verifiers.cross_encoder import REQUIREMENTS, CrossEncoder
+from training import requirements_eval, sensitivity
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def requests(k: int, seed: int, n: int) -> list[tuple[str, str, list[str]]]:
+    """n (narration kind, task, K narrations), drawn at random."""
+    rng = random.Random(seed)
+    tasks = {obj: [i.text for i in requirements_eval.load_items(objects=[obj])] for obj in requirements_eval.VIEWS}
+    for p in sensitivity.load_pairs():
+        tasks["cup" if p.object == "cup" else "fork"] += [p.first, p.second]
+    out = []
+    for obj, texts in sorted(tasks.items()):
+        cands = requirements_eval.sim_candidates(obj)
+        for view, behaviours in requirements_eval.VIEWS[obj].items():
+            kind = "episode" if view == "episode" else "one phase"
+            for task in texts:
+                pool = [" ".join(rng.choice(cands[c]) for c in b.categories) for b in behaviours]
+                out.append((kind, task, [rng.choice(pool) for _ in range(k)]))
+    return rng.sample(out, min(n, len(out)))
+
+
+TODAY = "today: whole, judged"
+
+
+def measure(verifier: CrossEncoder, reqs, repeats: int) -> dict[str, dict[str, list[float]]]:
+    times = {r: {"one phase": [], "episode": []} for r in (TODAY, *REQUIREMENTS)}
+    for _ in range(repeats):
+        for kind, task, narrations in reqs:
+            for reading in times:
+                verifier.requirements = "whole" if reading == TODAY else reading
+                call = verifier.judge_many if reading == TODAY else verifier.check_many
+                t0 = time.perf_counter()
+                call([(task, narrations)])
+                times[reading][kind].append((time.perf_counter() - t0) * 1000)
+    return times
+
+
+def summary(times: dict) -> dict:
+    out = {}
+    for reading, kinds in times.items():
+        out[reading] = {kind: {"requests": len(ms), "median_ms": round(statistics.median(ms), 2),
+                               "p95_ms": round(sorted(ms)[int(0.95 * (len(ms) - 1))], 2)}
+                        for kind, ms in kinds.items()}
+        for kind in kinds:
+            base = statistics.median(times[TODAY][kind])
+            out[reading][kind]["vs_today"] = round(statistics.median(kinds[kind]) / base, 2)
+    return out
+
+
+def markdown(result: dict) -> str:
+    rows = [f"### Verify stage, K={result['k']}, {result['threads']} torch thread(s), {result['source']}", "",
+            "| reading | narrations | requests | median ms | p95 ms | median vs today |", "|---|---|---|---|---|---|"]
+    for reading, kinds in result["readings"].items():
+        rows += [f"| {reading} | {kind} | {s['requests']} | {s['median_ms']:.1f} | {s['p95_ms']:.1f} | "
+                 f"{s['vs_today']:.2f}x |" for kind, s in kinds.items()]
+    return "\n".join(rows) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cross-encoder", type=Path, required=True)
+    p.add_argument("--k", type=int, default=6)
+    p.add_argument("--requests", type=int, default=150)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=RESULTS / "verify_stage.json")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    verifier = CrossEncoder.load(args.cross_encoder)
+    reqs = requests(args.k, args.seed, args.requests)
+    measure(verifier, reqs[:10], 1)  # warm-up
+    result = {"k": args.k, "threads": args.threads, "source": str(args.cross_encoder), "requests": len(reqs),
+              "readings": summary(measure(verifier, reqs, args.repeats))}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    args.out.with_suffix(".md").write_text(markdown(result))
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()
