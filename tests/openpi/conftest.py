@@ -16,9 +16,13 @@ from bench.openpi_harness import openpi_server, proxy_thread
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="module", autouse=True)
 def _threads():
+    """One torch thread here, and the suite's own number again after this directory's tests."""
+    before = torch.get_num_threads()
     torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")
