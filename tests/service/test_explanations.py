@@ -90,3 +90,15 @@ def test_the_dashboards_latest_decisions_carry_the_requirements(explaining, rng,
     assert [c["violated"] for c in decision["candidates"]] == [c["violated"] for c in answer["candidates"]]
     page = httpx.get(f"{explaining.url}/dashboard", timeout=10).text
     assert "requirements checked" in page and "violates" in page
+
+
+def test_the_robot_clients_abstain_reason_names_the_violated_requirement(explaining, rng, make):
+    from forewarn_client.steered import abstain_reason
+
+    body = make.steer(rng, n=8, task=TASK, k=2)
+    reply = Client(explaining.url, timeout_s=60).steer(TASK, body["observation"], body["plans"], k=2)
+    violated = reply["candidates"][reply["chosen"]]["violated"]
+    reason = abstain_reason(reply)
+    assert reason.startswith("service abstained")
+    assert (repr(violated) in reason) if violated else reason.endswith("fits the task")
+    assert abstain_reason({"abstain": True}) == "service abstained: no candidate fits the task"  # an older server
