@@ -82,7 +82,7 @@ class StandardizedProjector(LatentProjector):
         out.linear.weight.copy_(self.linear.weight / self.std)
         out.linear.bias.copy_(self.linear.bias - out.linear.weight @ self.mean)
         if self.readout is not None:
-            out.readout.load_state_dict(self.readout.state_dict())
+            out.readout.float().load_state_dict(self.readout.state_dict())
             out.classes.copy_(self.classes)
         return out.eval()
 
@@ -94,6 +94,8 @@ def training_projector(lm: LatentLM, train_set: VQASet, probe: LatentProbe | Non
     and, with a probe, the readout token: the probe frozen, one embedding per outcome class."""
     proj = StandardizedProjector(lm.latent_dim, lm.hidden, train_set.latents, len(probe.classes) if probe else 0,
                                  state_dropout).to(device=lm.device, dtype=lm.dtype)
+    if proj.readout is not None:
+        proj.readout.float()  # the frozen probe stays float32 on a bf16 LM (LatentProjector.class_posterior)
     with torch.no_grad():
         emb_std = lm.model.get_input_embeddings().weight.float().std()
         proj.linear.weight.mul_(emb_std / proj.per_state(train_set.latents[:256].to(lm.device)).float().std())
