@@ -402,7 +402,7 @@ components:
           title: Task
           type: string
           maxLength: 2000
-          pattern: \S
+          pattern: '[^\u0009\u000a\u000b\u000c\u000d\u001c\u001d\u001e\u001f\u0020\u0085\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]'
         observation:
           $ref: '#/components/schemas/Observation'
         plans:
@@ -513,7 +513,7 @@ components:
           title: Task
           type: string
           maxLength: 2000
-          pattern: \S
+          pattern: '[^\u0009\u000a\u000b\u000c\u000d\u001c\u001d\u001e\u001f\u0020\u0085\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]'
         observation:
           anyOf:
           - $ref: '#/components/schemas/Observation'
@@ -546,7 +546,7 @@ components:
               type: string
               minLength: 1
               maxLength: 2000
-              pattern: \S
+              pattern: '[^\u0009\u000a\u000b\u000c\u000d\u001c\u001d\u001e\u001f\u0020\u0085\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]'
             minItems: 1
             type: array
             maxItems: 26

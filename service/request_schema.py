@@ -13,7 +13,16 @@ from pathlib import Path
 
 from .settings import Settings
 
-NOT_BLANK = r"\S"  # a pattern is searched, not anchored: at least one character that is not whitespace
+# Whitespace as both readers of the schema count it: Python's str.isspace() (\x1c-\x1f and \x85 too)
+# and JSON Schema's ECMA \s (\ufeff too). A plain \S would let a schema-valid "\x1f" fail the server.
+WHITESPACE = "\t\n\v\f\r\x1c\x1d\x1e\x1f \x85\xa0\u1680" + "".join(map(chr, range(0x2000, 0x200b))) + \
+    "\u2028\u2029\u202f\u205f\u3000\ufeff"
+# a pattern is searched, not anchored: at least one character that is not whitespace
+NOT_BLANK = "[^" + "".join(f"\\u{ord(c):04x}" for c in WHITESPACE) + "]"
+
+
+def is_blank(text: str) -> bool:
+    return not text.strip(WHITESPACE)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from .errors import error_item, field_problem
+from .request_schema import is_blank
 
 REQUEST_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
 
@@ -135,7 +136,7 @@ class _Task(_Request):
     @field_validator("task")
     @classmethod
     def _not_blank(cls, v: str) -> str:
-        if not v.strip():
+        if is_blank(v):
             raise PydanticCustomError("blank", "must not be blank")
         return _utf8(v)
 

@@ -9,6 +9,7 @@ import numpy as np
 from forewarn_client import codec
 
 from .errors import error_item, field_problem
+from .request_schema import is_blank
 from .schemas import NarrateRequest, SteerRequest, VerifyRequest, validate_request
 from .settings import Settings
 
@@ -74,7 +75,7 @@ def check_request(req: SteerRequest | NarrateRequest | VerifyRequest, spec: Mode
         errors.append(error_item(["body", "deadline_ms"], f"must be <= {settings.max_deadline_ms:g}"))
     if narrations is not None:
         errors += [error_item(["body", "narrations", i], "must not be blank")
-                   for i, n in enumerate(narrations) if not n.strip()]
+                   for i, n in enumerate(narrations) if is_blank(n)]
     if obs is not None:
         for cam in obs.images:
             if cam not in spec.cameras:

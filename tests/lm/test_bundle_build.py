@@ -50,7 +50,7 @@ def test_build_writes_a_bundle_for_the_datasets_cameras_and_a_report(built):
     assert manifest["observation"]["cameras"] == ["front", "wrist"] and manifest["observation"]["image_size"] == 64
     assert manifest["action"] == {**manifest["action"], "dim": 8, "horizon": 64}
     assert manifest["verifier"]["kind"] == "verifier" and manifest["lm"]["verifier_adapter"]  # reused
-    assert manifest["training"]["task"] == "my_arm"
+    assert manifest["training"]["task"] == "pick up the mug"  # the dataset's one task string (meta/tasks.parquet)
     report = json.loads((built["work"] / "report.json").read_text())
     assert report["world_model"]["steps"] == 4 and np.isfinite(report["world_model"]["val_loss"])
     assert np.isfinite(report["narrator"]["best"]["val_loss"]) and report["narrator"]["stopped"] == "epochs"

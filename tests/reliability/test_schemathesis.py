@@ -11,6 +11,7 @@ takes it minutes per case."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from collections import Counter
@@ -33,6 +34,7 @@ from schemathesis.checks import (
 )
 from schemathesis.config import SchemathesisConfig
 
+from service.request_schema import NOT_BLANK, is_blank
 from tests.reliability import st_hooks  # noqa: F401 - registers the msgpack serializer and deserializer
 from tests.reliability.conftest import API_KEY, AUTH, REPO, SMALL_SETTINGS
 from tests.reliability.test_corpus import PROBLEM_FIELDS
@@ -66,9 +68,13 @@ def test_openapi_yaml_states_the_cup_bundle_s_shapes_and_the_limits():
     plans = schemas["SteerRequest"]["properties"]["plans"]
     assert (plans["minItems"], plans["maxItems"], plans["items"]["minItems"], plans["items"]["items"]["maxItems"]) \
         == (1, 256, 64, 8)
-    assert schemas["SteerRequest"]["properties"]["task"]["pattern"] == r"\S"
+    assert schemas["SteerRequest"]["properties"]["task"]["pattern"] == NOT_BLANK
     narrations = schemas["VerifyRequest"]["properties"]["narrations"]["anyOf"][0]
-    assert narrations["items"]["minLength"] == 1 and narrations["items"]["pattern"] == r"\S"
+    assert narrations["items"]["minLength"] == 1 and narrations["items"]["pattern"] == NOT_BLANK
+    # a string the pattern takes is one the server takes: whitespace as Python and ECMA regexes count it
+    for text in ("\x1f", "\x85", "\ufeff", " \t"):
+        assert is_blank(text) and not re.search(NOT_BLANK, text), repr(text)
+    assert re.search(NOT_BLANK, " a\x1f") and not is_blank(" a\x1f")
     assert len(schemas["VerifyRequest"]["oneOf"]) == 2
 
 
