@@ -145,34 +145,28 @@ def markdown_tables(reports: list[dict]) -> tuple[dict, str]:
     class_lines = ["", "Per class (mean over seeds; windows per class in brackets):", "",
                    "| method | " + " | ".join(f"{c} ({r0['imagined']['counts'].get(c, 0)})" for c in classes) + " |",
                    "|---|" + "---|" * len(classes)]
-    for trained in ("imagined", "oracle"):
-        group = [r for r in reports if r["trained_on"] == trained]
-        for kind, words in LATENT_KINDS.items():
-            if not group:
-                continue
-            accs = [r[kind]["gt_accuracy"] for r in group]
-            row = f"{_name(trained)} (trained on {LATENT_KINDS[trained]}, evaluated on {words})"
-            per_class = {c: statistics.mean(r[kind]["per_category"][c] for r in group) for c in classes
-                         if all(c in r[kind]["per_category"] for r in group)}
-            table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs),
-                          "per_category": per_class}
-            lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
-                         + ", ".join(f"{a:.2f}" for a in accs) + " |")
-            class_lines.append(f"| {row} | " + " | ".join(f"{per_class[c]:.2f}" if c in per_class else "-"
-                                                         for c in classes) + " |")
-    for kind, words in LATENT_KINDS.items():  # the ceiling: the same for every narrator of one world model
-        if not all("probe" in r[kind] for r in reports):
-            continue
-        accs = [r[kind]["probe"]["gt_accuracy"] for r in reports]
-        per_class = {c: statistics.mean(r[kind]["probe"]["per_category"][c] for r in reports) for c in classes
-                     if all(c in r[kind]["probe"]["per_category"] for r in reports)}
-        row = f"latent probe, fitted on the training data's train split (ceiling on {words})"
+    def add_row(row: str, scores: list[dict]) -> None:
+        """One method's overall and per-class rows: the mean over its reports' scores."""
+        accs = [sc["gt_accuracy"] for sc in scores]
+        per_class = {c: statistics.mean(sc["per_category"][c] for sc in scores) for c in classes
+                     if all(c in sc["per_category"] for sc in scores)}
         table[row] = {"mean": statistics.mean(accs), "std": statistics.pstdev(accs), "seeds": len(accs),
                       "per_category": per_class}
         lines.append(f"| {row} | {table[row]['mean']:.3f} | {table[row]['std']:.3f} | {len(accs)} | "
                      + ", ".join(f"{a:.2f}" for a in accs) + " |")
         class_lines.append(f"| {row} | " + " | ".join(f"{per_class[c]:.2f}" if c in per_class else "-"
                                                      for c in classes) + " |")
+
+    for trained in ("imagined", "oracle"):
+        group = [r for r in reports if r["trained_on"] == trained]
+        for kind, words in LATENT_KINDS.items():
+            if group:
+                add_row(f"{_name(trained)} (trained on {LATENT_KINDS[trained]}, evaluated on {words})",
+                        [r[kind] for r in group])
+    for kind, words in LATENT_KINDS.items():  # the ceiling: the same for every narrator of one world model
+        if all("probe" in r[kind] for r in reports):
+            add_row(f"latent probe, fitted on the training data's train split (ceiling on {words})",
+                    [r[kind]["probe"] for r in reports])
     if "missing" in r0["probe"]:
         lines.append(f"\nNo latent-probe ceiling: {r0['probe']['missing']}.")
     for trained in ("imagined", "oracle"):
