@@ -147,13 +147,16 @@ def main() -> int:
     # one by default: on a shared 2-core machine a second thread spins against other work (10x slower)
     p.add_argument("--torch-threads", type=int, default=1, help="the served bundle's torch threads")
     p.add_argument("--deadline-ms", type=float, default=60_000, help="per steer request (60 s at most)")
+    p.add_argument("--no-weigh-outcomes", action="store_true",
+                   help="choose by each mode's own narration only (the ablation of weigh_outcomes)")
     args = p.parse_args()
 
     from sim.spec import shipped_specs
 
     specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
     service = ServerProcess(args.bundle, server_id="paper-tables",
-                            settings={"max_plans": 256, "torch_threads": args.torch_threads}).start()
+                            settings={"max_plans": 256, "torch_threads": args.torch_threads,
+                                      "weigh_outcomes": not args.no_weigh_outcomes}).start()
     try:
         service.wait_ready(300)
         choosers = {"base policy": "base", "FOREWARN": service.url}
@@ -167,7 +170,8 @@ def main() -> int:
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
     meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,
-            "machine": f"{os.cpu_count()} CPU cores", "torch_threads": args.torch_threads}
+            "machine": f"{os.cpu_count()} CPU cores", "torch_threads": args.torch_threads,
+            "weigh_outcomes": not args.no_weigh_outcomes}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"paper_tables_{args.task}.json").write_text(
         json.dumps({"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows}, indent=1))

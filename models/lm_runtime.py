@@ -390,9 +390,10 @@ class LatentLM(nn.Module):
         return self.projector(latents.to(self.device, self.projector.weight.dtype))
 
     def batch_inputs(self, seqs: Sequence[Sequence[int]], skip: int, latents: torch.Tensor | None,
-                     latent_starts: Sequence[int] | None):
-        """Left-padded embeddings of seqs[i][skip:], with projected latents spliced in; the mask and
-        position ids continue after `skip` already-cached prefix tokens."""
+                     latent_starts: Sequence[int] | None, projected: bool = False):
+        """Left-padded embeddings of seqs[i][skip:], with projected latents spliced in (`projected`:
+        `latents` are soft tokens [M, n, H] already); the mask and position ids continue after `skip`
+        already-cached prefix tokens."""
         rows = [s[skip:] for s in seqs]
         B, S = len(rows), max(len(r) for r in rows)
         ids = torch.full((B, S), self.pad_id, dtype=torch.long)
@@ -407,7 +408,8 @@ class LatentLM(nn.Module):
             for i, r in enumerate(rows):
                 start = S - len(r) + latent_starts[i] - skip
                 slots[i, start:start + self.n_latents] = True
-            embeds = embeds.masked_scatter(slots[..., None], self.project(latents).to(embeds.dtype))
+            soft = latents.to(self.device) if projected else self.project(latents)
+            embeds = embeds.masked_scatter(slots[..., None], soft.to(embeds.dtype))
         positions = (skip + mask.cumsum(1) - 1).clamp(min=skip)
         return embeds, mask, positions
 
@@ -473,14 +475,15 @@ class LatentLM(nn.Module):
         """The transformers causal LM under the peft wrapper (its LoRA layers stay in place)."""
         return self.model.get_base_model() if self.has_adapters else self.model
 
-    def greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32) -> list[str]:
+    def greedy(self, seqs, latents=None, latent_starts=None, max_new_tokens: int = 32,
+               projected: bool = False) -> list[str]:
         """Greedy continuations of the prompts (batched; each stops at an end-of-turn token). With
         `speculative`, drafted tokens are checked several at a time (see the module docstring); the
         result is the same token for token, and what was decoded teaches the adapter's DraftTable. On a
         CPU with `adaptive_threads`, it runs on as many of torch's threads as other processes leave
         cores free (CpuShare), and gives the thread count back afterwards."""
         with self._decode_threads():
-            return self._greedy(seqs, latents, latent_starts, max_new_tokens)
+            return self._greedy(seqs, latents, latent_starts, max_new_tokens, projected)
 
     @contextlib.contextmanager
     def _decode_threads(self):
@@ -495,14 +498,14 @@ class LatentLM(nn.Module):
         finally:
             torch.set_num_threads(cap)
 
-    def _greedy(self, seqs, latents, latent_starts, max_new_tokens: int) -> list[str]:
+    def _greedy(self, seqs, latents, latent_starts, max_new_tokens: int, projected: bool) -> list[str]:
         table = self.memory.drafts.setdefault(self._active, DraftTable()) if self.speculative else None
         causal = self._causal_lm()
         decoder, head = causal.get_decoder(), causal.get_output_embeddings()
         dev, B = self.device, len(seqs)
         skip = self._prefix_len(seqs, latent_starts)
         cache = self._prefix_cache(seqs[0][:skip], B)
-        embeds, mask, positions = self.batch_inputs(seqs, skip, latents, latent_starts)
+        embeds, mask, positions = self.batch_inputs(seqs, skip, latents, latent_starts, projected)
         stop = set(self.stop_ids)
         out: list[list[int]] = [[] for _ in range(B)]
         done = [False] * B

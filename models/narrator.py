@@ -13,6 +13,7 @@ ADAPTER = "narrator"
 class Narrator:
     def __init__(self, lm: LatentLM):
         self.lm = lm
+        self._outcomes: list[str] | None = None
 
     def prompt(self) -> tuple[list[int], int]:
         """Token ids of the narration prompt with n_latents placeholders, and where they start."""
@@ -27,3 +28,16 @@ class Narrator:
         M = latents.shape[0]
         with self.lm.inference(ADAPTER):
             return self.lm.greedy([ids] * M, latents, [start] * M, max_new_tokens)
+
+    def outcome_narrations(self, max_new_tokens: int = 32) -> list[str]:
+        """One narration per outcome class of the projector's readout, narrated from the class alone
+        (LatentProjector.outcome_tokens); [] for a projector without a readout. Decoded once, then kept."""
+        projector = self.lm.projector
+        if projector.n_classes == 0:
+            return []
+        if self._outcomes is None:
+            ids, start = self.prompt()
+            with torch.inference_mode(), self.lm.inference(ADAPTER):
+                self._outcomes = self.lm.greedy([ids] * projector.n_classes, projector.outcome_tokens(),
+                                                [start] * projector.n_classes, max_new_tokens, projected=True)
+        return self._outcomes

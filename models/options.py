@@ -17,6 +17,8 @@ class SteerOptions:
     narration_tokens: int = 32  # the longest narration, in tokens
     calibration: str | None = None  # the choice calibration; None: the bundle verifier's
     chunk: int = 128  # most plans per world-model and narrator forward
+    # choose by the readout's outcome distribution (models.steering) where the narrator has a readout
+    weigh_outcomes: bool = True
 
 
 DEFAULT_OPTIONS = SteerOptions()

@@ -10,7 +10,11 @@ and a narrator fed one state per token learns to copy the common phrasings inste
 `state_dropout` (training only, like nn.Dropout) zeroes the per-state tokens of a random share of the
 windows, so that the LM learns to name the outcome from the readout token and not from the states
 it memorised. The safetensors file holds `weight`, `bias` and, with a readout, `readout.weight`,
-`readout.bias` and `classes` (the class embeddings); a file without them is a per-state projector."""
+`readout.bias` and `classes` (the class embeddings); a file without them is a per-state projector.
+
+With a readout, steering weighs outcomes (models.steering): the narrator narrates each class from its
+outcome_tokens() once, and a candidate's choice score is its class posterior's expected fulfilment of
+the task, each class judged by the verifier on that class's narration."""
 
 from __future__ import annotations
 
@@ -52,6 +56,13 @@ class LatentProjector(nn.Module):
         product in bf16 would round the probe's margins away)."""
         w, b = self.readout.weight.float(), self.readout.bias.float()
         return (latents.flatten(1).float() @ w.T + b).softmax(-1)
+
+    def outcome_tokens(self) -> torch.Tensor:
+        """[C, n, H] the soft tokens of a future whose outcome is certainly class c: its embedding as the
+        readout token, the per-state tokens zeroed (what state dropout taught the LM to narrate)."""
+        tokens = self.classes.new_zeros(self.n_classes, self.n_latents, self.classes.shape[1])
+        tokens[:, 0] = self.classes
+        return tokens
 
     def forward(self, latents: torch.Tensor) -> torch.Tensor:
         tokens = self.per_state(latents)

@@ -1,6 +1,7 @@
 """The FOREWARN method over a bundle: aggregate the policy's N plans into K modes, imagine each mode's
 latent future with the world model, narrate it, choose the mode that fits the task and judge every
-mode (abstain when none is judged acceptable).
+mode (abstain when none is judged acceptable). With a readout narrator, the choice weighs every
+outcome the readout foresees for a mode by how well the verifier judges it to fulfil the task.
 
 `steer` decides for one observation. `run_batch` computes a batch of steer, narrate and verify queries
 with one world-model rollout, one narration decode and one choose/judge pass, which is what the
@@ -144,6 +145,13 @@ def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]], threshold
     return out
 
 
+def _expected_fulfilment(bundle: Bundle, latents: torch.Tensor, fulfils: torch.Tensor) -> torch.Tensor:
+    """[K] each candidate's chance of fulfilling the task over the outcomes its readout foresees: the
+    class posterior weighted by each class narration's p_success. The narration names the likeliest
+    outcome only; a rim grasp narrated as a handle lift at 0.6 is a worse choice than one at 0.99."""
+    return bundle.narrator.lm.projector.class_posterior(latents) @ fulfils
+
+
 @torch.inference_mode()
 def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = DEFAULT_OPTIONS) -> list:
     """One answer per query: a Decision (steer), Narrated (narrate) or Verified (verify), each with
@@ -185,11 +193,21 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    checked = dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
-                                      options.abstain_threshold), strict=True)) if judged else {}
+    outcomes = (bundle.narrator.outcome_narrations(options.narration_tokens)
+                if steer and options.weigh_outcomes and bundle.verifier.choice_from_judge else [])
+    # a steer query also judges the narration of every outcome class, in the same verifier pass
+    items = [(queries[i].task, [*narrations[i], *(outcomes if queries[i].kind == "steer" else [])]) for i in judged]
+    checked = (dict(zip(judged, _check(bundle.verifier, items, options.abstain_threshold), strict=True))
+               if judged else {})
+    fulfils = {}
+    for i in steer if outcomes else []:
+        c, m = checked[i], len(narrations[i])
+        fulfils[i] = c.p_success[m:].float()
+        checked[i] = Checked(c.requirements, c.p_success[:m], c.violated[:m])
     p_success = {i: c.p_success for i, c in checked.items()}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
-        scores = {i: choice_from_judgement(p_success[i]) for i in steer}
+        scores = {i: choice_from_judgement(_expected_fulfilment(bundle, latents[i], fulfils[i]) if i in fulfils
+                                           else p_success[i]) for i in steer}
     else:
         items = [(queries[i].task, narrations[i]) for i in steer]
         calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)

@@ -93,6 +93,9 @@ class Settings(ModelSettings):
     warmup: bool = True
     drain_timeout_s: float = Field(30.0, ge=0)
     narration_tokens: int = Field(DEFAULT_OPTIONS.narration_tokens, ge=1, le=256)
+    weigh_outcomes: bool = Field(DEFAULT_OPTIONS.weigh_outcomes,
+                                 description="with a readout narrator, choose by each mode's expected "
+                                             "fulfilment over the outcomes the readout foresees")
     choice_calibration: Literal[CALIBRATIONS] | None = Field(
         DEFAULT_OPTIONS.calibration,
         description="position-bias calibration of the choice (default: the bundle's); 'cyclic' asks K orders, "
@@ -144,6 +147,7 @@ class Settings(ModelSettings):
     def steer_options(self) -> SteerOptions:
         return SteerOptions(abstain_threshold=self.abstain_threshold, aggregation_seed=self.aggregation_seed,
                             representative=self.plan_representative, narration_tokens=self.narration_tokens,
+                            weigh_outcomes=self.weigh_outcomes,
                             calibration=self.choice_calibration, chunk=self.max_batch_candidates)
 
     def limits(self) -> dict:

@@ -164,3 +164,18 @@ def test_judge_method_choice_is_the_softmax_of_the_judged_log_odds(tiny):
     # one candidate's judgement does not depend on where it is listed
     torch.testing.assert_close(tiny.verifier.choose(task, NARRATIONS[::-1], method="judge"), q.flip(0), rtol=0,
                                atol=1e-5)
+
+
+def test_outcome_tokens_are_each_class_embedding_alone_with_the_states_withheld():
+    from models.projector import LatentProjector
+
+    proj = LatentProjector(latent_dim=6, hidden=4, n_latents=3, n_classes=2)
+    torch.nn.init.normal_(proj.classes)
+    tokens = proj.outcome_tokens()
+    assert tokens.shape == (2, 3, 4)
+    torch.testing.assert_close(tokens[:, 0], proj.classes)
+    assert not tokens[:, 1:].any()
+
+
+def test_a_projector_without_a_readout_has_no_outcome_narrations(tiny):
+    assert tiny.lm.projector.n_classes == 0 and tiny.narrator.outcome_narrations() == []
