@@ -106,7 +106,9 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
     specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
     header = " | ".join(f"{s} ({sp})" for s, sp in specs)
     out = [f"# {task}: steering success (trials per cell as given, seed {meta['seed']}, "
-           f"N={meta['samples']} plans -> K={DEFAULT_K})", "", f"| method | {header} |",
+           f"N={meta['samples']} plans -> K={DEFAULT_K}"
+           f"{'' if meta.get('weigh_outcomes', True) else '; FOREWARN chooses by the narrations alone'})", "",
+           f"| method | {header} |",
            "|---" * (len(specs) + 1) + "|"]
     for m in methods:
         cells = []
