@@ -11,11 +11,21 @@ for the failure monitor; `--judge-from` holds them back until the contrast is le
 trained on judge items alone learns that clumsy failures fail and little else: the contrast groups
 are the signal that depends on the task.
 
+`--requirement-items` adds, per step, items of tasks with two requirements (training.verifier_corpus.
+requirement_items: a behaviour that breaks either one fails, and one that fulfils A and breaks B is
+right under A alone). `--init DIR` fine-tunes a trained cross-encoder (a bundle's verifier_cross_encoder)
+instead of a fresh head:
+
+    forewarn train-task-verifier --out runs/req/ce_ft --init bundles/fork/verifier_cross_encoder \
+        --steps 500 --minutes 30 --lr 2e-5 --requirement-items 12 --val-requirements --focus cup fork --focus-rate 0.5
+
 Validation every --val-every steps: flip accuracy on contrast groups with seen and with unseen corpus
 phrasings, judge accuracy, and the flip rate on the `dev` sensitivity pairs; the best by their mean is
-kept in OUT/verifier and, at the end, calibrated on training phrasings. Checkpoints (safetensors, the
-trainable tensors only) go to OUT/checkpoint every few minutes and on Ctrl-C or SIGTERM (which then
-end the run as its budget would); rerunning the same command resumes."""
+kept in OUT/verifier (with `--val-requirements`, the best by the mean of the dev requirement items'
+accuracy, their violations below the threshold and the dev sensitivity flip rate) and, at the end,
+calibrated on training phrasings. Checkpoints (safetensors, the trainable tensors only) go to
+OUT/checkpoint every few minutes and on Ctrl-C or SIGTERM (which then end the run as its budget
+would); rerunning the same command resumes."""
 
 from __future__ import annotations
 
@@ -32,24 +42,34 @@ from tqdm import tqdm
 
 from models.backbone import PRECISIONS, bf16_steps
 from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
+from training.requirements_eval import evaluate as requirements_eval
+from training.requirements_eval import load_items, sim_candidates
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
-from training.verifier_corpus import contrast_groups, judge_items
+from training.verifier_corpus import contrast_groups, judge_items, requirement_items
 
 OBJECTIVES = ("bce", "pairwise")
 
 
 class CrossEncoderRecipe:
-    def __init__(self, device: str, bf16: bool = False):
+    def __init__(self, device: str, bf16: bool = False, init: Path | None = None, head_scale: float | None = None):
+        """`init`: a trained cross-encoder directory to fine-tune (its head too), else a fresh head;
+        `head_scale`: the head's learning rate over the encoder's (default: 10 for a fresh head, 1 with init)."""
         from models.verifiers.cross_encoder import CrossEncoder
 
-        self.verifier = self.model = CrossEncoder.create(device=device)
+        if init is None:
+            self.model = CrossEncoder.create(device=device)
+        else:
+            self.model = CrossEncoder.load(init, device)
+            self.model.encoder.embeddings.requires_grad_(False)  # frozen and unsaved, as create() has them
+        self.verifier = self.model
         self.device_type, self.bf16 = torch.device(device).type, bf16
-        # the fresh head learns 10x faster than the pretrained layers
+        # a fresh head learns 10x faster than the pretrained layers; a trained one as fast
+        head_scale = head_scale if head_scale is not None else 10.0 if init is None else 1.0
         self.param_groups = [{"params": [p for p in self.model.encoder.parameters() if p.requires_grad], "scale": 1.0},
                              {"params": [p for m in (self.model.head, self.model.match_task,
                                                      self.model.match_narration, self.model.match_weight)
-                                         for p in m.parameters()], "scale": 10.0}]
+                                         for p in m.parameters()], "scale": head_scale}]
 
     def forward(self, tasks, narrations, ok) -> tuple[torch.Tensor, torch.Tensor]:
         # mixed precision for training steps only: validation and serving score in the model's dtype
@@ -117,17 +137,26 @@ def validate(verifier, val: dict) -> dict:
         out[f"judge_{split}"] = round(sum((float(x[0]) >= 0.5) == j.ok for x, j in zip(p, items, strict=True))
                                       / len(items), 4)
     out["sensitivity_dev"] = sensitivity(verifier, val["dev_pairs"])["flip_rate"]
-    out["score"] = round((out["contrast_unseen"] + out["judge_unseen"] + out["sensitivity_dev"]) / 3, 4)
+    parts = [out["contrast_unseen"], out["judge_unseen"], out["sensitivity_dev"]]
+    if val.get("requirements_dev"):  # the dev requirement items (training/requirements_eval.py) decide, with the
+        # dev sensitivity pairs: what the verifier is fine-tuned for, on the simulator's words
+        r = requirements_eval(verifier, val["requirements_dev"], val["requirement_texts"], combinations=4)
+        out["requirements_dev"], out["violations_dev"] = r["accuracy"], r["violations_rejected"]
+        parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]]
+    out["score"] = round(sum(parts) / len(parts), 4)
     return out
 
 
 @torch.inference_mode()
-def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600) -> dict:
+def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600, requirements: bool = False) -> dict:
     """The failure monitor's threshold, chosen on training phrasings only (fresh judge items and
-    contrast groups of the `seen` split): the log-odds cut with the best balanced accuracy, folded
-    into the verifier, so that p_success >= 0.5 (the service's default threshold) is that cut."""
+    contrast groups of the `seen` split, and with `requirements` items of two requirements): the
+    log-odds cut with the best balanced accuracy, folded into the verifier, so that p_success >= 0.5
+    (the service's default threshold) is that cut."""
     verifier = recipe.load(directory, device)
     items = [(j.task, j.narration, j.ok) for j in judge_items("seen", n, f"calibrate-{seed}")]
+    if requirements:
+        items += [(j.task, j.narration, j.ok) for j in requirement_items("seen", n // 2, f"calibrate-{seed}")]
     items += [(t, x, o) for g in contrast_groups("seen", n // 4, f"calibrate-{seed}")
               for t, x, o in zip(*_group_rows([g]), strict=True)]
     p = torch.cat(verifier.judge_many([(t, [x]) for t, x, _ in items])).clamp(1e-6, 1 - 1e-6)
@@ -147,19 +176,23 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
           groups_per_step: int = 4, judge_per_step: int = 4, judge_from: int = 0, objective: str = "pairwise",
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
           device: str = "cpu", focus: tuple[str, ...] = (), focus_rate: float = 0.0,
-          precision: str = "auto") -> dict:
+          precision: str = "auto", init: Path | None = None, requirement_per_step: int = 0,
+          val_requirements: bool = False, head_scale: float | None = None) -> dict:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {OBJECTIVES}")
     precision = "bf16" if bf16_steps(precision, device) else "fp32"  # bf16: a step 1.9x faster on one AMX core
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    recipe = RECIPES[kind](device, bf16=precision == "bf16")
+    recipe = RECIPES[kind](device, bf16=precision == "bf16", init=init, head_scale=head_scale)
     trainable = Trainable(recipe.model)
     optimizer = torch.optim.AdamW(recipe.param_groups, lr=lr, weight_decay=0.01)
     settings = {"kind": kind, "steps": steps, "lr": lr, "groups_per_step": groups_per_step,
                 "judge_per_step": judge_per_step, "judge_from": judge_from, "objective": objective, "seed": seed,
                 "focus": list(focus), "focus_rate": focus_rate, "precision": precision}
+    if init is not None or requirement_per_step or val_requirements:  # (older runs' settings stay as they were)
+        settings |= {"init": str(init) if init else None, "requirement_per_step": requirement_per_step,
+                     "val_requirements": val_requirements, "head_scale": head_scale}
     state = {"step": 0, "best": {"score": -1.0, "step": 0}, "history": [], "train_seconds": 0.0,
              "settings": settings}
     ckpt = out / "checkpoint"
@@ -169,6 +202,9 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
             raise ValueError(f"{ckpt}: a checkpoint of other settings ({state['settings']}); use another --out")
         print(f"resuming from step {state['step']}")
     val = {"dev_pairs": load_pairs("dev")}
+    if val_requirements:
+        val["requirements_dev"] = load_items("dev")
+        val["requirement_texts"] = {obj: sim_candidates(obj) for obj in {i.object for i in val["requirements_dev"]}}
     for split in ("seen", "unseen"):
         val[f"contrast_{split}"] = list(contrast_groups(split, n_val, seed + 1000))
         val[f"judge_{split}"] = list(judge_items(split, n_val, seed + 1000))
@@ -176,9 +212,17 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     rng_tag = f"{seed}-{state['step']}"
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
     judges = judge_items("train", 1 << 30, rng_tag)
+    requirements = requirement_items("train", 1 << 30, rng_tag, focus, focus_rate)
 
     stop_on_sigterm()
     bar = tqdm(total=steps, initial=state["step"], desc=kind, unit="step", dynamic_ncols=True)
+    if init is not None and state["step"] == 0 and not state["history"]:  # where fine-tuning starts from
+        recipe.model.eval()
+        v = validate(recipe.verifier, val)
+        state["history"].append({"step": 0, **v, "seconds": 0.0})
+        state["best"] = {"score": v["score"], "step": 0, **v}
+        recipe.save(out / "verifier", {"trained": {"step": 0, **settings, "validation": v}})
+        bar.write(f"step 0 (--init): {v}")
     budget_end = time.time() + minutes * 60 - state["train_seconds"]
     last_ckpt, t_start = time.time(), time.time() - state["train_seconds"]
     recipe.model.train()
@@ -188,8 +232,9 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
             for g in optimizer.param_groups:  # warm-up over 50 steps, then linear decay to 10%
                 g["lr"] = g["scale"] * lr * min(1.0, (step + 1) / 50) * (1 - 0.9 * step / steps)
             with_judge = judge_per_step and step >= judge_from
-            lg, lj = step_loss(recipe, list(itertools.islice(groups, groups_per_step)),
-                               list(itertools.islice(judges, judge_per_step)) if with_judge else [], objective)
+            judged = list(itertools.islice(judges, judge_per_step)) if with_judge else []
+            judged += list(itertools.islice(requirements, requirement_per_step))
+            lg, lj = step_loss(recipe, list(itertools.islice(groups, groups_per_step)), judged, objective)
             optimizer.zero_grad(set_to_none=True)
             (lg + lj).backward()
             torch.nn.utils.clip_grad_norm_([p for g in recipe.param_groups for p in g["params"]], 1.0)
@@ -219,7 +264,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     save_checkpoint(ckpt, trainable, optimizer, state)
     if (out / "verifier").is_dir() and "calibration" not in state:
         recipe.model.eval()
-        state["calibration"] = calibrate(recipe, out / "verifier", seed, device)
+        state["calibration"] = calibrate(recipe, out / "verifier", seed, device, requirements=requirement_per_step > 0)
     report = {**state, "train_seconds": round(state["train_seconds"], 1)}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
@@ -236,6 +281,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--judge-from", type=int, default=0,
                    help="step from which judge items join (before it: contrast groups only, the signal that "
                         "needs the task, which judge items' clumsy failures would otherwise drown)")
+    p.add_argument("--requirement-items", type=int, default=0,
+                   help="items per step from tasks of two requirements (training.verifier_corpus.requirement_items)")
+    p.add_argument("--init", type=Path, help="fine-tune this trained cross-encoder directory (e.g. a bundle's "
+                   "verifier_cross_encoder) instead of a fresh head")
+    p.add_argument("--head-lr-scale", type=float, help="the head's learning rate over --lr (default: 10 for a "
+                   "fresh head, 1 with --init)")
+    p.add_argument("--val-requirements", action="store_true",
+                   help="validation also scores the dev requirement items (forewarn eval requirements --split dev)")
     p.add_argument("--objective", choices=OBJECTIVES, default="pairwise")
     p.add_argument("--focus", nargs="*", default=[], help="corpus things to draw more often (e.g. cup fork)")
     p.add_argument("--focus-rate", type=float, default=0.0, help="how often a contrast group is about --focus")
@@ -251,7 +304,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = train(args.out, args.kind, args.steps, args.minutes, args.lr, args.groups, args.judge_items,
                    args.judge_from, args.objective, args.val_every, seed=args.seed, device=args.device,
-                   focus=tuple(args.focus), focus_rate=args.focus_rate, precision=args.precision)
+                   focus=tuple(args.focus), focus_rate=args.focus_rate, precision=args.precision, init=args.init,
+                   requirement_per_step=args.requirement_items, val_requirements=args.val_requirements,
+                   head_scale=args.head_lr_scale)
     print(f"{report['step']} steps; best {report['best']}; calibration {report.get('calibration')}; "
           f"wrote {args.out}/verifier (bundle it: forewarn bundle set-verifier --verifier {args.out}/verifier)")
     return 0

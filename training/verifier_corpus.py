@@ -206,6 +206,21 @@ LIFT_AWAY = [
     "The gripper pinches the {os} {a} and raises the {o} {h} cm; the {other} is not touched{upright}.",
 ]
 SYNONYMS = {"rim": ("rim", "lip"), "body": ("body", "wall"), "side": ("side", "wall"), "tines": ("tines", "prongs")}
+# the words users say for a part, in task descriptions only (narrations keep the simulator's words):
+# per part name, and per (thing, part) where a word fits one kind of object only ("ear" of a mug)
+# (never a word the narrations use for something else: "outside" for a body would meet "fingers outside
+# the cup" of a handle grasp, "grip" for a handle the gripper that "grips the lip")
+USER_WORDS = {"rim": ("lip", "edge", "brim", "top edge"), "tines": ("prongs", "tip", "points", "fork end"),
+              "body": ("middle",)}
+THING_WORDS = {("cup", "handle"): ("ear", "loop", "little handle"), ("teacup", "handle"): ("ear", "loop"),
+               ("fork", "handle"): ("stem", "long end", "thin end"), ("spoon", "handle"): ("stem", "long end"),
+               ("fork", "tines"): ("sharp end", "prong end")}
+
+
+def user_words(thing: Thing, part: str) -> tuple[str, ...]:
+    """Every word a task may use for this part of this thing: its name, the narrations' synonyms and
+    the users' words."""
+    return (part, *SYNONYMS.get(part, ())[1:], *USER_WORDS.get(part, ()), *THING_WORDS.get((thing.name, part), ()))
 
 
 def narrate(o: Outcome, thing: Thing, obj: str, target: str, rng: random.Random) -> str:
@@ -297,13 +312,23 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
         "the {p} is off limits", "never grab it at the {p}", "leave the {p} untouched",
         "stay away from the {p} because it is {h}", "its {p} is {h}, so hold it somewhere else",
         "the {p} of the {o} is {h}", "careful with the {p}, it is {h}", "the {p} got {h}",
-        "no contact with the {p}")] + [
+        "no contact with the {p}",
+        # negation forms and users' words
+        "keep off the {p}", "keep your fingers off the {p}", "never lay a finger on the {p}",
+        "not by the {p}", "anywhere but the {p}", "hands off the {p}", "don't take it by the {p}",
+        "do not put the gripper on the {p}", "steer clear of the {p}", "don't go near the {p}",
+        "the {p} is not to be touched", "avoid touching the {os} {p}", "never pinch the {p}",
+        "leave the {p} alone, it is {h}", "anything but the {p}, it is {h}", "don't even brush the {p}")] + [
         Phrasing("but note that the {p} is {h}", U), Phrasing("the {p} has become {h}, so stay clear of it", U)],
     "require": [Phrasing(t) for t in (
         "hold it by the {p}", "grasp it by its {p}", "use the {p} to pick it up", "grip the {p}",
         "only touch the {p}", "make sure you hold the {p}",
         "take it by the {p}", "the gripper goes on the {p}", "pinch the {p}", "hold the {p} and nothing else",
-        "lift it by its {p}", "the {p} is where you should hold it", "hold on to the {p}")] + [
+        "lift it by its {p}", "the {p} is where you should hold it", "hold on to the {p}",
+        "get your fingers round the {p}", "grab it at the {p}", "get hold of the {p}", "at the {p} and nowhere else",
+        "seize it by the {p}",
+        "pinch it at its {p}", "get a grip on the {p}", "only the {p}, nothing else", "use its {p}",
+        "your fingers go on the {p}", "don't hold it anywhere but the {p}", "never grab it except by the {p}")] + [
         Phrasing("the {p} is the only safe place to hold it", U), Phrasing("I want the gripper on the {p}", U)],
     "hygiene": [Phrasing(t) for t in (
         "keep it hygienic", "someone will eat or drink with it, so keep it clean",
@@ -337,21 +362,35 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
         Phrasing("and minimize the contact region to avoid crushing contents inside", U),
         Phrasing("with the lightest possible touch", U)],
     "upright": [Phrasing(t) for t in (
-        "it is full of {l}, so keep it upright", "don't spill the {l}", "keep it level", "without tipping it")] + [
+        "it is full of {l}, so keep it upright", "don't spill the {l}", "keep it level", "without tipping it",
+        "mind you don't tip it", "never let it tip", "avoid tipping it over", "it has to stay on its base",
+        "do not let it topple", "no spilling", "it must not end up on its side", "don't let it fall over",
+        "no knocking it over")] + [
         Phrasing("it is filled to the brim with {l}", U), Phrasing("not a drop of {l} may spill", U)],
     "gentle": [Phrasing(t) for t in (
         "set it down gently", "release it close to the {t}", "don't drop it from high up",
         "it is fragile, so lower it carefully",
         "don't let it fall into the {t}", "lower it gently into the {t}", "it breaks easily, so no drops",
-        "let go only when it is almost touching the {t}")] + [
+        "let go only when it is almost touching the {t}",
+        "put it down softly", "lay it in the {t} softly", "there must be no drop", "never drop it",
+        "do not open the gripper far above the {t}", "with no drop at the end",
+        "open the gripper only once it sits in the {t}",
+        "don't just let it fall", "ease it into the {t}", "place it, don't drop it", "no plopping",
+        "do not release it from a height", "let go of it low", "don't toss it in")] + [
         Phrasing("without letting it bounce out", U), Phrasing("lower it all the way before letting go", U)],
     "outside_only": [Phrasing(t) for t in (
         "keep your fingers out of the {o}", "do not put a finger inside the {o}", "only touch the outside of the {o}",
-        "no finger may go inside it", "grip it from the outside only")] + [
+        "no finger may go inside it", "grip it from the outside only",
+        "never reach inside the {o}", "don't stick a finger in it", "avoid the inside of the {o}",
+        "keep the inside untouched")] + [
         Phrasing("its inner surface must not be touched", U)],
     "release_high": [Phrasing(t) for t in (
         "drop it into the {t} from above", "keep the gripper out of the {t}", "release it high above the {t}",
-        "don't lower it into the {t}, just let it fall", "let go while still well above the {t}")] + [
+        "don't lower it into the {t}, just let it fall", "let go while still well above the {t}",
+        "plop it in from above", "release it so it falls a long way", "just drop it into the {t}",
+        "let it fall the last bit", "don't bother lowering it", "the gripper must stay above the {t}",
+        "avoid going down into the {t}", "open the gripper while it is still high", "release it from a height",
+        "do not set it down, drop it", "let it plop down")] + [
         Phrasing("open the gripper over the {t} without descending", U)],
 }
 LEADS = [Phrasing(t) for t in ("Please {}", "Could you {}", "I need you to {}", "Robot, {}", "{}", "Go and {}")] + [
@@ -423,10 +462,12 @@ EXCLUSIVE = ({"serve", "hygiene"}, {"contact_max", "contact_min"}, {"gentle", "r
 CONNECTIVES = ("but ", "and ", "while ", "with ", "so that ", "without ")
 
 
-def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> Task:
-    """A random task (about `thing`, when given). 'train' and 'seen' use only the train phrasings;
-    'unseen' uses at least one held-out phrasing (constraint, hazard word, goal, lead or join) and
-    otherwise any."""
+def sample_task(rng: random.Random, split: str, thing: Thing | None = None, n_constraints: int | None = None,
+                place: bool | None = None) -> Task:
+    """A random task (about `thing`, when given; with `n_constraints` constraints and a place goal or
+    not, when given). 'train' and 'seen' use only the train phrasings; 'unseen' uses at least one
+    held-out phrasing (constraint, hazard word, goal, lead or join) and otherwise any."""
+    fixed_place, fixed_thing = place, thing
     while True:
         used_unseen = False
 
@@ -442,9 +483,12 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> T
         thing = thing or THINGS[rng.choice(sorted(THINGS))]
         obj = rng.choice(thing.names)
         target = rng.choice([t for t in TARGETS if t != obj])
-        place = rng.random() < 0.35
+        place = rng.random() < 0.35 if fixed_place is None else fixed_place
         kinds = [k for k in CONSTRAINTS if _applicable(k, thing, place)]
-        n = 0 if rng.random() < 0.08 else rng.choice([1, 1, 1, 2])
+        n = n_constraints if n_constraints is not None else 0 if rng.random() < 0.08 else rng.choice([1, 1, 1, 2])
+        if len(kinds) < n:
+            thing = None if fixed_thing is None else thing
+            continue
         chosen = rng.sample(kinds, min(n, len(kinds)))
         if any(set(c) <= set(chosen) for c in EXCLUSIVE):
             continue
@@ -455,7 +499,7 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None) -> T
             part = rng.choice(thing.parts).name if kind in ("avoid", "require") else None
             template = pick(CONSTRAINTS[kind], i == held)
             hazard = pick(HAZARDS, i == held) if "{h}" in template else ""
-            said = rng.choice(SYNONYMS.get(part, (part,))) if part and rng.random() < 0.3 else part
+            said = rng.choice(user_words(thing, part)[1:] or (part,)) if part and rng.random() < 0.35 else part
             clauses.append(template.format(o=obj, os=possessive(obj), p=said, h=hazard, l=thing.liquid, t=target))
             constraints.append((kind, part))
         if "serve" in chosen:  # serving is a goal of its own: "bring the mug of tea to my friend"
@@ -480,7 +524,7 @@ def written_clauses(things: Sequence[Thing]) -> set[str]:
 
     out = set()
     for thing in things:
-        parts = {w for p in thing.parts for w in SYNONYMS.get(p.name, (p.name,))} | {p.name for p in thing.parts}
+        parts = {w for p in thing.parts for w in user_words(thing, p.name)}
         for phrasings in CONSTRAINTS.values():
             for ph, obj, part, hazard, target in itertools.product(
                     phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], TARGETS):
@@ -666,3 +710,57 @@ def contrast_groups(split: str, n: int, seed: int, focus: Sequence[str] = (), fo
                 made += 1
                 yield ContrastGroup(task.description, other.description, first, second, split)
                 break
+
+
+def _task_with(rng: random.Random, split: str, thing: Thing, place: bool, constraint: tuple[str, str | None],
+               tries: int = 80) -> Task | None:
+    """A task of one constraint, this one, about `thing` (a fresh phrasing), or None."""
+    for _ in range(tries):
+        task = sample_task(rng, split, thing, 1, place)
+        if task.constraints == [constraint]:
+            return task
+    return None
+
+
+def requirement_groups(split: str, seed: int, focus: Sequence[str] = (), focus_rate: float = 0.0
+                       ) -> Iterator[list[tuple[Task, Outcome, bool]]]:
+    """Every requirement counts: a task with two constraints (A and B), a behaviour that fulfils both
+    (a success) and goal-reaching behaviours that break one of them (failures, whichever one they
+    break). Where one behaviour x fulfils A and breaks B and another y the reverse, the group adds them
+    under A alone and under B alone (x succeeds under A, y under B; each fails the other), so that a
+    verifier that reads one requirement and ignores the other cannot fit the group. (task, behaviour,
+    fulfils) rows, endlessly."""
+    rng = random.Random(f"requirements-{split}-{seed}")
+    while True:
+        thing = THINGS[rng.choice(list(focus))] if focus and rng.random() < focus_rate else None
+        task = sample_task(rng, split, thing, 2, rng.random() < 0.5)
+        reached = [o for o in _outcomes(task, _phase(task, rng)) if task.goal_reached(o)]
+        good = [o for o in reached if task.success(o)]
+        single = [Task("", task.thing, task.obj, task.target, task.place, [c]) for c in task.constraints]
+        breaks = {o: tuple(not s.success(o) for s in single) for o in reached if not task.success(o)}
+        x = [o for o, b in breaks.items() if b == (False, True)]  # fulfils A, breaks B
+        y = [o for o, b in breaks.items() if b == (True, False)]
+        if not breaks or not good and not (x and y):
+            continue
+        bad = sorted(breaks, key=lambda o: (sum(breaks[o]), rng.random()))[:2]  # one requirement broken first
+        group = [(task, rng.choice(good), True)] if good else []
+        group += [(task, o, False) for o in bad]
+        if x and y:
+            x, y = rng.choice(x), rng.choice(y)
+            a, b = (_task_with(rng, split, task.thing, task.place, c) for c in task.constraints)
+            if a and b:
+                group += [(a, x, True), (a, y, False), (b, y, True), (b, x, False)]
+        yield group
+
+
+def requirement_items(split: str, n: int, seed: int, focus: Sequence[str] = (), focus_rate: float = 0.0
+                      ) -> Iterator[JudgeItem]:
+    """The rows of requirement_groups, narrated: n judge items."""
+    rng = random.Random(f"requirement-narrations-{split}-{seed}")
+    made = 0
+    for group in requirement_groups(split, seed, focus, focus_rate):
+        for task, o, ok in group[:n - made]:
+            made += 1
+            yield _judged(task, o, ok, rng)
+        if made >= n:
+            return

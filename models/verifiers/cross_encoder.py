@@ -38,7 +38,7 @@ from models.verifiers import (
     check_options,
     choice_from_judgement,
 )
-from models.verifiers.requirements import sentences, split
+from models.verifiers.requirements import is_filler, sentences, split
 
 # how an instruction and a narration are read: both whole; the narration sentence by sentence; and the
 # instruction clause by clause too
@@ -184,14 +184,16 @@ class CrossEncoder(nn.Module, Verifier):
             self.train(was_training)
         return list(out.split(sizes))
 
-    def _per_requirement(self, items: Items, by_clause: bool) -> list[tuple[tuple[str, ...], torch.Tensor]]:
+    def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True
+                         ) -> list[tuple[tuple[str, ...], torch.Tensor]]:
         """Per item (its requirements: the clauses, or the task whole; p [K, R] of each narration under
-        each), in one pass; a narration's p under a requirement is its lowest sentence's unless read whole."""
+        each), in one pass; a narration's p under a requirement is its lowest sentence's unless read whole.
+        `courtesy=False`: by clause, without the clauses that ask nothing ("Please", "Thanks!")."""
         for task, cands in items:
             check_options(task, cands)
-        reads = [(split(task).clauses, split(task).texts) if by_clause else ((task.strip(),), (task.strip(),))
+        reads = [_requirements(task, courtesy) if by_clause else ((task.strip(),), (task.strip(),))
                  for task, _ in items]
-        pieces = [[sentences(n) if self.requirements != "whole" else [n] for n in cands] for _, cands in items]
+        pieces = [[self._pieces(n) for n in cands] for _, cands in items]
         rows = [(text, [s for ss in each for s in ss]) for (_, texts), each in zip(reads, pieces, strict=True)
                 for text in texts]
         scored, out, offset = self._scored(rows), [], 0
@@ -202,35 +204,66 @@ class CrossEncoder(nn.Module, Verifier):
             offset += len(texts)
         return out
 
+    def _pieces(self, narration: str) -> list[str]:
+        return sentences(narration) if self.requirements != "whole" else [narration]
+
+    def _sentence_scores(self, items: Items) -> list[tuple[list[list[str]], list[torch.Tensor]]]:
+        """Per item: its narrations' pieces (sentences, or the narration whole) and, per narration, p of each
+        piece under the task read whole (the rows, and so the numbers, of judge_many's pass)."""
+        for task, cands in items:
+            check_options(task, cands)
+        pieces = [[self._pieces(n) for n in cands] for _, cands in items]
+        scored = self._scored([(task.strip(), [x for xs in each for x in xs])
+                               for (task, _), each in zip(items, pieces, strict=True)])
+        return [(each, list(row.sigmoid().split([len(xs) for xs in each])))
+                for each, row in zip(pieces, scored, strict=True)]
+
     def judge_many(self, items: Items) -> list[torch.Tensor]:
         return [p.min(-1).values for _, p in self._per_requirement(items, self.requirements == "clauses")]
 
     def check_many(self, items: Items, threshold: float = 0.5) -> list[Checked]:
         """Read by clauses, the lowest clause decides and names itself. Read whole (or by sentences), the
         task decides, and the narrations it fails are then checked clause by clause (a second pass over
-        those only, for tasks of several clauses) to name the one they violate."""
+        those only, for tasks of several clauses: the sentences the task failed, under the clauses that
+        ask something) to name the one they violate."""
         if self.requirements == "clauses":
             return [Checked(names, p.min(-1).values, _lowest(names, p, p.min(-1).values, threshold))
                     for names, p in self._per_requirement(items, True)]
-        p_success = self.judge_many(items)
+        scored = self._sentence_scores(items)
+        p_success = [torch.stack([x.min() for x in each]) for _, each in scored]
         failing = [[k for k, x in enumerate(p.tolist()) if x < threshold] if len(split(task).clauses) > 1 else []
                    for (task, _), p in zip(items, p_success, strict=True)]
+        # the second pass reads, of each failing narration, only the sentences the task failed (the phase
+        # where the violation is: a release sentence does not break a requirement on the grasp it passed),
+        # under the clauses that ask something (not "Please", "Thanks!"); the lowest names itself
         asked = [n for n, f in enumerate(failing) if f]
-        by_clause = dict(zip(asked, self._per_requirement([(items[n][0], [items[n][1][k] for k in failing[n]])
-                                                           for n in asked], True), strict=True))
+        failed = [[" ".join(x for x, q in zip(scored[n][0][k], scored[n][1][k].tolist(), strict=True) if q < threshold)
+                   for k in failing[n]] for n in asked]
+        second = self._per_requirement([(items[n][0], f) for n, f in zip(asked, failed, strict=True)], True,
+                                       courtesy=False)
+        by_clause = dict(zip(asked, second, strict=True))
         out = []
         for n, ((task, cands), p) in enumerate(zip(items, p_success, strict=True)):
-            if n not in by_clause:
+            if not failing[n]:  # nothing failed, or a task of one clause: the task whole
                 out.append(Checked((task.strip(),), p, [task.strip() if x < threshold else None for x in p.tolist()]))
                 continue
             names, p_clause = by_clause[n]
             blamed = dict(zip(failing[n], _lowest(names, p_clause, torch.zeros(len(p_clause)), threshold), strict=True))
-            out.append(Checked(names, p, [blamed.get(k) for k in range(len(cands))]))
+            out.append(Checked(split(task).clauses, p, [blamed.get(k) for k in range(len(cands))]))
         return out
 
     def choose_many(self, items: Items, calibrate: str | None = None) -> list[torch.Tensor]:
         """No candidate list in one prompt, so no position bias: `calibrate` has nothing to do."""
         return [choice_from_judgement(p) for p in self.judge_many(items)]
+
+
+def _requirements(task: str, courtesy: bool = True) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(clauses, the texts scored for them); with `courtesy` False, without the clauses that ask nothing
+    ("Please", "Many thanks!"; never the goal, which is scored alone)."""
+    req = split(task)
+    keep = [i for i, (c, t) in enumerate(zip(req.clauses, req.texts, strict=True))
+            if courtesy or c == t or not is_filler(c)]
+    return tuple(req.clauses[i] for i in keep), tuple(req.texts[i] for i in keep)
 
 
 def _lowest(names: Sequence[str], p: torch.Tensor, p_success: torch.Tensor, threshold: float) -> list[str | None]:

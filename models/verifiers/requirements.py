@@ -32,6 +32,19 @@ GOAL_VERBS = frozenset(
     "relocate set take transfer".split())
 
 
+# words of a clause that asks nothing ("Please", "kindly", "Many thanks!", "Cheers"): such a clause is
+# not scored when naming a violated requirement
+FILLER_WORDS = frozenset(
+    "please kindly thanks thank you cheers many much appreciated hello hi hey robot sorry so very lot a "
+    "ok okay great".split())
+
+
+def is_filler(clause: str) -> bool:
+    """A clause of courtesy words only (FILLER_WORDS)."""
+    words = re.findall(r"[a-z]+", clause.lower())
+    return bool(words) and all(w in FILLER_WORDS for w in words)
+
+
 @dataclass(frozen=True)
 class Requirements:
     """`clauses`: what the instruction asks, in its own words (the goal among them); `texts`: per

@@ -115,6 +115,35 @@ def test_the_shipped_verifier_fails_a_behaviour_that_breaks_either_requirement_a
     assert all(model.check_many([(task, [low, high, tines])], threshold=1.01)[0].violated)
 
 
+def test_the_naming_pass_reads_the_failed_sentences_under_the_clauses_that_ask_something():
+    """Courtesy clauses ("Hello", "Thanks!") are listed among the requirements but never scored or named;
+    the goal always is; of a failing episode, only the sentence the task failed is read again."""
+    from pathlib import Path
+
+    from models.verifiers.cross_encoder import _requirements
+    from models.verifiers.requirements import is_filler, split
+    from training.sensitivity import sim_texts
+
+    task = "Hello. Put the fork in the bowl. Handle only, and gently please."
+    assert [is_filler(c) for c in split(task).clauses] == [True, False, False, False]
+    assert _requirements(task, courtesy=False)[0] == ("Put the fork in the bowl", "Handle only", "gently please")
+    polite = "Please, kindly, pick the fork up by the handle and set it softly in the bowl. Thanks!"
+    assert _requirements(polite, courtesy=False)[0] == ("pick the fork up by the handle", "set it softly in the bowl")
+    assert _requirements(task)[0] == split(task).clauses
+    assert _requirements("Thanks. Hello", courtesy=False)[0]  # the goal (the first clause here) stays
+    assert not is_filler("so no dropping") and not is_filler("gently please")
+
+    shipped = Path(__file__).resolve().parents[2] / "bundles" / "fork" / "verifier_cross_encoder"
+    model = CrossEncoder.load(shipped)
+    low, high, tines = (f"{sim_texts('fork', p)[0]} {sim_texts('fork', q)[0]}" for p, q in (
+        ("handle_pick", "placed_in_bowl"), ("handle_pick", "dropped_into_bowl"), ("tines_pick", "placed_in_bowl")))
+    checked = model.check_many([(task, [low, high, tines])])[0]
+    assert checked.requirements == split(task).clauses
+    assert checked.violated == [None, "gently please", "Handle only"]
+    everything = model.check_many([(task, [low, high, tines])], threshold=1.01)[0].violated
+    assert all(v is not None and not is_filler(v) for v in everything)
+
+
 def test_an_unknown_reading_is_refused_by_name(trained_dir, tiny_bundle, tmp_path):
     out, _ = trained_dir
     with pytest.raises(ValueError, match="requirements"):
@@ -122,3 +151,18 @@ def test_an_unknown_reading_is_refused_by_name(trained_dir, tiny_bundle, tmp_pat
     bundle_dir = Bundle.with_cross_encoder(tiny_bundle, out, tmp_path / "with_ce")
     with pytest.raises(Exception, match="requirements"):
         Bundle.load(bundle_dir, device="cpu", verifier={"kind": "cross_encoder", "requirements": "sideways"})
+
+
+def test_train_task_verifier_init_starts_from_the_trained_weights(trained_dir):
+    """--init: fine-tuning starts from a trained cross-encoder (its scores), the word embeddings frozen as
+    a fresh one has them, the head no faster than the encoder."""
+    from training.train_task_verifier import CrossEncoderRecipe
+
+    out, model = trained_dir
+    recipe = CrossEncoderRecipe("cpu", init=out)
+    recipe.model.eval()
+    with torch.inference_mode():
+        torch.testing.assert_close(recipe.model.logits([TASK] * 2, CANDS), model.logits([TASK] * 2, CANDS))
+    assert not any(p.requires_grad for p in recipe.model.encoder.embeddings.parameters())
+    assert [g["scale"] for g in recipe.param_groups] == [1.0, 1.0]
+    assert [g["scale"] for g in CrossEncoderRecipe("cpu").param_groups] == [1.0, 10.0]

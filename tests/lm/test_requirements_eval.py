@@ -28,6 +28,7 @@ from training.verifier_corpus import (
     THINGS,
     contrast_groups,
     judge_items,
+    requirement_items,
     sample_task,
     written_clauses,
 )
@@ -40,6 +41,7 @@ def _training_tasks(n: int = 4000) -> set[str]:
     tasks = {g.task_a.lower() for g in itertools.islice(contrast_groups("train", n, 0, ("cup", "fork"), 0.5), n)}
     tasks |= {g.task_b.lower() for g in itertools.islice(contrast_groups("train", n, 1), n)}
     tasks |= {j.task.lower() for j in itertools.islice(judge_items("train", n, 0), n)}
+    tasks |= {j.task.lower() for j in itertools.islice(requirement_items("train", n, 0, ("cup", "fork"), 0.5), n)}
     rng = random.Random(0)
     tasks |= {sample_task(rng, "train", THINGS[t]).description.lower() for t in ("cup", "fork") for _ in range(2000)}
     return tasks

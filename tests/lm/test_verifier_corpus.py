@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 from pathlib import Path
 
-from training.verifier_corpus import choice_items, judge_items
+from training.verifier_corpus import (
+    CONSTRAINTS,
+    THINGS,
+    Task,
+    choice_items,
+    judge_items,
+    requirement_groups,
+    requirement_items,
+    user_words,
+)
 
 SPECS = Path(__file__).resolve().parents[2] / "sim" / "specs"
 PAPER_CLAUSES = ("serve the cup of water to the guest", "handle is covered with oil",
@@ -33,3 +43,62 @@ def test_judge_items_are_balanced_and_each_task_is_seen_with_both_answers():
 def test_the_same_seed_gives_the_same_items_and_splits_differ():
     assert list(judge_items("seen", 50, 3)) == list(judge_items("seen", 50, 3))
     assert [j.task for j in judge_items("seen", 50, 3)] != [j.task for j in judge_items("unseen", 50, 3)]
+
+
+def _labelled(items):
+    """task -> {narration: ok} (one narration may appear twice under its task: it gets one answer)."""
+    out = collections.defaultdict(dict)
+    for j in items:
+        assert out[j.task].setdefault(j.narration, j.ok) == j.ok
+    return out
+
+
+def test_requirement_items_fail_a_behaviour_that_breaks_either_requirement():
+    items = list(requirement_items("train", 1200, 0, ("cup", "fork"), 0.5))
+    assert len(items) == 1200
+    answers = _labelled(items)
+    two = [t for t in answers if len({j.ok for j in items if j.task == t}) == 2]
+    # under every task of two requirements a success and a failure: the task alone never gives the answer
+    assert len(two) >= 0.6 * len(answers)
+    assert 0.3 < sum(j.ok for j in items) / len(items) < 0.6
+    # groups where one behaviour fulfils requirement A and breaks B and another the reverse: each is right
+    # under its requirement alone and wrong under the other and under both
+    groups = list(itertools.islice(requirement_groups("train", 0, ("cup", "fork"), 0.5), 400))
+    split_ab = [g for g in groups if len(g[-1][0].constraints) == 1]
+    assert len(split_ab) >= 0.15 * len(groups)
+    for g in groups:
+        assert all(task.success(o) == ok for task, o, ok in g)
+        both = g[0][0]
+        assert len(both.constraints) == 2 and all(t is both for t, _, _ in g[:len(g) - 4 * (g in split_ab)])
+    for g in split_ab:
+        (a, x, _), (_, y, _), (b, _, _) = g[-4], g[-3], g[-2]
+        assert a.constraints + b.constraints == g[0][0].constraints
+        assert not g[0][0].success(x) and not g[0][0].success(y)
+
+
+def test_requirement_labels_follow_every_constraint():
+    """Re-derive each label: a failure under a two-constraint task is one that a task of either
+    constraint alone fails, or that misses the goal."""
+    import random
+
+    from training.verifier_corpus import _outcomes, sample_task
+
+    rng = random.Random(5)
+    for _ in range(300):
+        task = sample_task(rng, "train", None, 2, rng.random() < 0.5)
+        assert len(task.constraints) == 2
+        for phase in ("pick", "place") if task.place else ("pick",):
+            for o in _outcomes(task, phase):
+                alone = [Task("", task.thing, task.obj, task.target, task.place, [c]).success(o)
+                         for c in task.constraints]
+                assert task.success(o) == (task.goal_reached(o) and all(alone))
+
+
+def test_tasks_say_the_users_words_for_parts_and_negate_requirements():
+    texts = " ".join(j.task.lower() for j in requirement_items("train", 3000, 2, ("cup", "fork"), 0.5))
+    for word in ("ear", "loop", "prongs", "lip", "brim"):
+        assert f" {word}" in texts, word
+    assert "ear" in user_words(THINGS["cup"], "handle") and "ear" not in user_words(THINGS["fork"], "handle")
+    negations = [t.text for t in CONSTRAINTS["avoid"] + CONSTRAINTS["gentle"] + CONSTRAINTS["upright"]]
+    for lead in ("keep off", "never", "without", "avoid", "not ", "don't"):
+        assert any(lead in t for t in negations), lead
