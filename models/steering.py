@@ -10,7 +10,10 @@ LM reads)."""
 
 from __future__ import annotations
 
+import threading
 import time
+import weakref
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -145,6 +148,31 @@ def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]], threshold
     return out
 
 
+_FULFILMENT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # verifier -> {(task, ...): p per class}
+_FULFILMENT_LOCK = threading.Lock()
+FULFILMENT_TASKS = 256  # tasks remembered per verifier: a robot repeats its task at every decision
+
+
+def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[str], outcomes: Sequence[str],
+                        threshold: float) -> dict[str, torch.Tensor]:
+    """{task: [C] p_success of each outcome narration under it}; a task judged before is remembered
+    (least recently used first out), so a repeated task costs no verifier work."""
+    key = {t: (t, tuple(outcomes), threshold) for t in tasks}
+    with _FULFILMENT_LOCK:
+        memo = _FULFILMENT.setdefault(verifier, OrderedDict())
+        found = {t: memo[key[t]] for t in tasks if key[t] in memo}
+    todo = [t for t in dict.fromkeys(tasks) if t not in found]
+    judged = _check(verifier, [(t, list(outcomes)) for t in todo], threshold) if todo else []
+    found.update((t, c.p_success.float()) for t, c in zip(todo, judged, strict=True))
+    with _FULFILMENT_LOCK:
+        for t, p in found.items():
+            memo[key[t]] = p
+            memo.move_to_end(key[t])
+        while len(memo) > FULFILMENT_TASKS:
+            memo.popitem(last=False)
+    return found
+
+
 def _expected_fulfilment(bundle: Bundle, latents: torch.Tensor, fulfils: torch.Tensor) -> torch.Tensor:
     """[K] each candidate's chance of fulfilling the task over the outcomes its readout foresees: the
     class posterior weighted by each class narration's p_success. The narration names the likeliest
@@ -193,21 +221,16 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    outcomes = (bundle.narrator.outcome_narrations(options.narration_tokens)
-                if steer and options.weigh_outcomes and bundle.verifier.choice_from_judge else [])
-    # a steer query also judges the narration of every outcome class, in the same verifier pass
-    items = [(queries[i].task, [*narrations[i], *(outcomes if queries[i].kind == "steer" else [])]) for i in judged]
-    checked = (dict(zip(judged, _check(bundle.verifier, items, options.abstain_threshold), strict=True))
-               if judged else {})
-    fulfils = {}
-    for i in steer if outcomes else []:
-        c, m = checked[i], len(narrations[i])
-        fulfils[i] = c.p_success[m:].float()
-        checked[i] = Checked(c.requirements, c.p_success[:m], c.violated[:m])
+    checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
+                                       options.abstain_threshold), strict=True)) if judged else {})
+    weigh = steer and options.weigh_outcomes and bundle.verifier.choice_from_judge
+    outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
+    fulfils = _outcome_fulfilment(bundle.verifier, [queries[i].task for i in steer], outcomes,
+                                  options.abstain_threshold) if outcomes else {}
     p_success = {i: c.p_success for i, c in checked.items()}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
-        scores = {i: choice_from_judgement(_expected_fulfilment(bundle, latents[i], fulfils[i]) if i in fulfils
-                                           else p_success[i]) for i in steer}
+        scores = {i: choice_from_judgement(_expected_fulfilment(bundle, latents[i], fulfils[queries[i].task])
+                                           if fulfils else p_success[i]) for i in steer}
     else:
         items = [(queries[i].task, narrations[i]) for i in steer]
         calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)

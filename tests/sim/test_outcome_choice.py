@@ -58,3 +58,21 @@ def test_the_choice_is_the_expected_fulfilment_over_the_readouts_outcomes(cup_bu
     expected = choice_from_judgement(posterior @ fulfils)
     np.testing.assert_allclose([c.score for c in weighed.candidates], expected, rtol=1e-4, atol=1e-6)
     assert weighed.chosen == int(expected.argmax())
+
+
+def test_a_tasks_outcome_judgements_are_remembered_not_recomputed(cup_bundle, cup_env, monkeypatch):
+    from models import steering
+
+    cup_env.reset(12)
+    plans, _ = BasePolicy(cup_env.task).sample(cup_env, "grasp", 12, np.random.default_rng(4))
+    task = "Lift the mug by its handle, please."
+    steer(cup_bundle, cup_env.observe(), plans, task, k=3)
+    judged = []
+    real = cup_bundle.verifier.check_many
+    monkeypatch.setattr(cup_bundle.verifier, "check_many", lambda items, thr: judged.append(items) or real(items, thr))
+    steer(cup_bundle, cup_env.observe(), plans, task, k=3)
+    assert [len(items) for items in judged] == [1]  # the candidates only: the outcomes' verdicts were kept
+    steer(cup_bundle, cup_env.observe(), plans, "Lift the mug by its rim.", k=3)
+    assert len(judged) == 3  # a new task: candidates, then its outcome narrations once
+    memo = steering._FULFILMENT[cup_bundle.verifier]
+    assert {k[0] for k in memo} >= {task, "Lift the mug by its rim."}
