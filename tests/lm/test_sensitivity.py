@@ -11,30 +11,43 @@ from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
 from training.verifier_corpus import GOALS_PICK, GOALS_PLACE, THINGS, sample_task, written_clauses
 
+SPECS = Path(__file__).resolve().parents[2] / "sim" / "specs"
 
-def test_no_sensitivity_description_contains_a_clause_the_corpus_can_write():
-    descriptions = [d.lower() for p in load_pairs() for d in (p.first, p.second)]
+
+def held_out_specs() -> set[str]:
+    """The descriptions of the closed-loop specs written for this evaluation (the paper's four are corpus
+    tasks by design)."""
+    import json
+
+    from training.verifier_corpus import PAPER_TASKS
+
+    paper = {t[0] for t in PAPER_TASKS.values()}
+    return {json.loads(f.read_text())["description"] for f in SPECS.glob("*.json")} - paper
+
+
+def held_out_descriptions() -> set[str]:
+    """What no training corpus may write: the sensitivity pairs and the held-out spec descriptions."""
+    return {d for p in load_pairs() for d in (p.first, p.second)} | held_out_specs()
+
+
+def test_no_held_out_description_contains_a_clause_the_corpus_can_write():
+    descriptions = [d.lower() for d in held_out_descriptions()]
     clauses = written_clauses([THINGS["cup"], THINGS["fork"]])
     assert len(clauses) > 1000
     hits = [(c, d) for d in descriptions for c in clauses if c in d]
     assert not hits, hits[:5]
 
 
-def test_the_held_out_sim_specs_are_sensitivity_descriptions():
-    """So the clause test above covers the closed-loop specs written for this evaluation too."""
-    import json
-
-    from training.verifier_corpus import PAPER_TASKS
-
-    specs = Path(__file__).resolve().parents[2] / "sim" / "specs"
-    paper = {t[0] for t in PAPER_TASKS.values()}
-    ours = {json.loads(f.read_text())["description"] for f in specs.glob("*.json")} - paper
-    assert len(ours) >= 6
-    assert ours <= {d for p in load_pairs("eval") for d in (p.first, p.second)}
+def test_the_held_out_sim_specs_are_most_of_the_shipped_ones():
+    """So the two leak tests cover the closed-loop specs written for this evaluation: most of them are
+    sensitivity descriptions too, and all are checked as descriptions."""
+    ours = held_out_specs()
+    assert len(ours) >= 7
+    assert len(ours & {d for p in load_pairs("eval") for d in (p.first, p.second)}) >= 6
 
 
-def test_no_sensitivity_description_is_a_corpus_task():
-    descriptions = {d.lower().rstrip(".") for p in load_pairs() for d in (p.first, p.second)}
+def test_no_held_out_description_is_a_corpus_task():
+    descriptions = {d.lower().rstrip(".") for d in held_out_descriptions()}
     rng = __import__("random").Random(0)
     for split in ("train", "unseen"):
         for thing in ("cup", "fork"):
