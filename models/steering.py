@@ -177,7 +177,8 @@ def _expected_fulfilment(bundle: Bundle, latents: torch.Tensor, fulfils: torch.T
     """[K] each candidate's chance of fulfilling the task over the outcomes its readout foresees: the
     class posterior weighted by each class narration's p_success. The narration names the likeliest
     outcome only; a rim grasp narrated as a handle lift at 0.6 is a worse choice than one at 0.99."""
-    return bundle.narrator.lm.projector.class_posterior(latents) @ fulfils
+    projector = bundle.narrator.lm.projector  # on the LM's device; the latents and verdicts are on the CPU
+    return projector.class_posterior(latents.to(projector.classes.device)).cpu() @ fulfils.cpu()
 
 
 @torch.inference_mode()
