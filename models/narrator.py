@@ -13,7 +13,7 @@ ADAPTER = "narrator"
 class Narrator:
     def __init__(self, lm: LatentLM):
         self.lm = lm
-        self._outcomes: list[str] | None = None
+        self._outcomes: dict[int, list[str]] = {}  # max_new_tokens -> one narration per readout class
 
     def prompt(self) -> tuple[list[int], int]:
         """Token ids of the narration prompt with n_latents placeholders, and where they start."""
@@ -35,9 +35,10 @@ class Narrator:
         projector = self.lm.projector
         if projector.n_classes == 0:
             return []
-        if self._outcomes is None:
+        if max_new_tokens not in self._outcomes:
             ids, start = self.prompt()
             with torch.inference_mode(), self.lm.inference(ADAPTER):
-                self._outcomes = self.lm.greedy([ids] * projector.n_classes, projector.outcome_tokens(),
-                                                [start] * projector.n_classes, max_new_tokens, projected=True)
-        return self._outcomes
+                self._outcomes[max_new_tokens] = self.lm.greedy(
+                    [ids] * projector.n_classes, projector.outcome_tokens(), [start] * projector.n_classes,
+                    max_new_tokens, projected=True)
+        return self._outcomes[max_new_tokens]

@@ -224,7 +224,7 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
     checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
                                        options.abstain_threshold), strict=True)) if judged else {})
-    weigh = steer and options.weigh_outcomes and bundle.verifier.choice_from_judge
+    weigh = bool(steer) and options.weigh_outcomes and bundle.verifier.choice_from_judge
     outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
     fulfils = _outcome_fulfilment(bundle.verifier, [queries[i].task for i in steer], outcomes,
                                   options.abstain_threshold) if outcomes else {}
