@@ -141,10 +141,13 @@ def plot_curve(history: list[dict], path: Path) -> None:
 def train(data: Path, out: Path, preset: str = "small", steps: int | None = None, batch: int | None = None,
           lr: float | None = None, seq_len: int | None = None, split_seed: int = 0, seed: int = 0,
           checkpoint_every: int = 250, device: str | None = None, resume: bool = True,
-          progress: bool = True, minutes: float | None = None, patience: int | None = None) -> dict:
+          progress: bool = True, minutes: float | None = None, patience: int | None = None,
+          init: Path | None = None) -> dict:
     """Train on the dataset's train split, validate on its val split every `checkpoint_every` steps and
     keep the best validated weights in `out`; stop at `steps`, at the `minutes` budget (a rerun resumes)
-    or after `patience` validations without improvement (converged). The test split is never read."""
+    or after `patience` validations without improvement (converged). The test split is never read.
+    `init` warm-starts from a trained world model (a bundle's or a run's, same config, its own
+    normalisation): more steps for an undertrained model without repeating the ones it had."""
     tc = TRAIN_PRESETS[preset]
     tc = TrainConfig(steps or tc.steps, batch or tc.batch, seq_len or tc.seq_len, lr or tc.lr, tc.eps, tc.clip)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -158,8 +161,14 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     image_size = next(iter(first.images.values())).shape[1]
     cfg = WorldModelConfig.preset(preset, cameras=tuple(first.images), image_size=image_size,
                                   proprio_dim=first.proprio.shape[1], action_dim=first.actions.shape[1])
-    model = WorldModel(cfg, MinMax.fit(np.concatenate([e.proprio for e in train_eps])),
-                       MinMax.fit(np.concatenate([e.actions for e in train_eps]))).to(dev)
+    if init is not None:
+        model = WorldModel.load(init, dev)
+        if model.cfg.to_json() != cfg.to_json():
+            raise ValueError(f"--init {init}: its config {model.cfg.to_json()} is not the {preset!r} preset's for this "
+                             f"dataset ({cfg.to_json()})")
+    else:
+        model = WorldModel(cfg, MinMax.fit(np.concatenate([e.proprio for e in train_eps])),
+                           MinMax.fit(np.concatenate([e.actions for e in train_eps]))).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, eps=tc.eps)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint"
@@ -174,7 +183,7 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     def checkpoint(step: int) -> None:
         save_checkpoint(ckpt, model, optimizer, {"step": step, "config": cfg.to_json(), "history": history,
                                                  "best": best, "split_seed": split_seed, "data": str(data),
-                                                 "preset": preset})
+                                                 "preset": preset, "init": str(init) if init else None})
 
     deadline = time.time() + minutes * 60 if minutes else float("inf")
     model.train()
@@ -214,7 +223,7 @@ def train(data: Path, out: Path, preset: str = "small", steps: int | None = None
     errors = open_loop_errors(model, val_eps, min(tc.seq_len, min(len(e) for e in val_eps)))
     plot_open_loop(errors, out / "open_loop.png")
     plot_curve(history, out / "validation_curve.png")
-    report = {"preset": preset, "steps": tc.steps, "seq_len": tc.seq_len,
+    report = {"preset": preset, "init": str(init) if init else None, "steps": tc.steps, "seq_len": tc.seq_len,
               "steps_run": history[-1]["step"] if history else start_step,
               "stopped": stopped, "best": best, "train_episodes": len(train_eps), "val_episodes": len(splits["val"]),
               "split": {"seed": split_seed, **{k: [e.name for e in v] for k, v in splits.items() if k != "test"}},
@@ -247,6 +256,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 on a shared machine)")
     p.add_argument("--no-resume", dest="resume", action="store_false", help="ignore an existing checkpoint")
+    p.add_argument("--init", type=Path,
+                   help="warm-start from a trained world model directory (a bundle's or a run's; same preset)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -256,9 +267,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = train(args.data, args.out, args.preset, args.steps, args.batch, args.lr, args.seq_len,
                        args.split_seed, args.seed, args.checkpoint_every, args.device, args.resume,
-                       minutes=args.minutes, patience=args.patience)
+                       minutes=args.minutes, patience=args.patience, init=args.init)
     except DataFileError as e:
         print(f"error: bad dataset: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as e:  # a checkpoint or --init that does not fit this run
+        print(f"error: {e}", file=sys.stderr)
         return 2
     ol = report["open_loop_mean"]
     print(f"{report['stopped']} after {report['steps_run']} steps ({time.time() - t0:.0f} s this run); best "

@@ -73,6 +73,24 @@ def test_resume_continues_from_the_checkpoint(squares_file, tmp_path):
     assert second["history"][:2] == first["history"]
 
 
+def test_init_warm_starts_from_a_trained_world_model(squares_file, trained, tmp_path):
+    trained_dir, report = trained
+    kw = dict(preset="tiny", steps=1, batch=2, seq_len=16, lr=1e-6, checkpoint_every=1, progress=False)
+    fresh = train(squares_file, tmp_path / "fresh", **kw)
+    warm = train(squares_file, tmp_path / "warm", init=trained_dir, **kw)
+    # one tiny step from the trained weights validates where the trained model did, far below a fresh start
+    assert warm["history"][0]["val_loss"] < 1.1 * report["best"]["val_loss"]
+    assert warm["history"][0]["val_loss"] < 0.5 * fresh["history"][0]["val_loss"]
+    assert warm["init"] == str(trained_dir)
+
+
+def test_cli_refuses_an_init_of_another_preset_by_name(squares_file, trained, tmp_path, capsys):
+    code = forewarn(["train-world-model", "--data", str(squares_file), "--out", str(tmp_path / "o"),
+                     "--preset", "small", "--init", str(trained[0]), "--steps", "1"])
+    assert code == 2
+    assert "--init" in capsys.readouterr().err
+
+
 def test_window_sampler_weights_episodes_by_their_number_of_windows(squares_file):
     episodes = load_episodes(squares_file)
     episodes[0].actions = np.concatenate([episodes[0].actions] * 10)  # one long episode
