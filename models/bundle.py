@@ -183,14 +183,18 @@ class Bundle:
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod
-    def with_narrator(src: Path, narrator_bundle: Path, out_dir: Path) -> Path:
+    def with_narrator(src: Path, narrator_bundle: Path, out_dir: Path, world_model: bool = False) -> Path:
         """A copy of bundle `src` whose narrator (LoRA adapter and projector, and the training record)
         is that of `narrator_bundle` (`forewarn train-narrator` output), its verifiers kept. The narrator
-        must have been trained on the same world model and backbone, with the same narration prompt."""
+        must have been trained on the same world model and backbone, with the same narration prompt;
+        with `world_model` the narrator's world model (and its observation and action normalisation)
+        replaces the bundle's instead: a re-trained world model and the narrator trained on it."""
         src, narrator_bundle, out_dir = Path(src), Path(narrator_bundle), Path(out_dir)
         ours, theirs = Bundle.read_manifest(src), Bundle.read_manifest(narrator_bundle)
-        if not _same_tensors(src / ours["world_model"]["weights"], narrator_bundle / theirs["world_model"]["weights"]):
-            raise BundleError(f"{narrator_bundle}: its narrator was trained on another world model than {src}'s")
+        if not world_model and not _same_tensors(src / ours["world_model"]["weights"],
+                                                 narrator_bundle / theirs["world_model"]["weights"]):
+            raise BundleError(f"{narrator_bundle}: its narrator was trained on another world model than {src}'s "
+                              "(replace both with --with-world-model)")
         for key in ("backbone", "n_latents"):
             if ours["lm"][key] != theirs["lm"][key]:
                 raise BundleError(f"{narrator_bundle}: lm.{key} is {theirs['lm'][key]!r}, "
@@ -198,13 +202,18 @@ class Bundle:
         for key in ("system", "narrate"):
             if (ours["lm"].get("prompts") or {}).get(key) != (theirs["lm"].get("prompts") or {}).get(key):
                 raise BundleError(f"{narrator_bundle}: its narrator was trained with another {key!r} prompt")
+        wm_files = (ours["world_model"]["weights"], ours["world_model"]["config_file"]) if world_model else ()
         tmp = _scratch(out_dir)
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(ADAPTER_DIR, PROJECTOR_FILE, MANIFEST))
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(ADAPTER_DIR, PROJECTOR_FILE, MANIFEST, *wm_files))
         shutil.copytree(narrator_bundle / theirs["lm"]["adapter"], tmp / ADAPTER_DIR)
         shutil.copy2(narrator_bundle / theirs["lm"]["projector"]["file"], tmp / PROJECTOR_FILE)
         manifest = {**ours, "created": datetime.now(UTC).isoformat(timespec="seconds"),
                     "lm": {**ours["lm"], "adapter": ADAPTER_DIR, "lora": theirs["lm"]["lora"],
                            "projector": {**theirs["lm"]["projector"], "file": PROJECTOR_FILE}}}
+        if world_model:
+            for name in (theirs["world_model"]["weights"], theirs["world_model"]["config_file"]):
+                shutil.copy2(narrator_bundle / name, tmp / name)
+            manifest.update({k: theirs[k] for k in ("world_model", "observation", "action")})
         if "training" in theirs:
             manifest["training"] = theirs["training"]
         return _seal(tmp, manifest, out_dir)

@@ -75,6 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sn = sub.add_parser("set-narrator", help="replace the bundle's narrator (adapter and projector)")
     sn.add_argument("--narrator", type=Path, required=True,
                     help="a train-narrator bundle trained on this bundle's world model")
+    sn.add_argument("--with-world-model", action="store_true",
+                    help="take the narrator bundle's world model too (a re-trained world model and its narrator)")
     half = sub.add_parser("half", help="store the bundle's tensors as float16")
     for s in (sv, sn, half):
         s.add_argument("--bundle", type=Path, required=True, help="bundle directory to start from")
@@ -110,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         elif args.action == "set-verifier":
             Bundle.with_verifier(args.bundle, args.verifier, out, args.choice_method)
         elif args.action == "set-narrator":
-            Bundle.with_narrator(args.bundle, args.narrator, out)
+            Bundle.with_narrator(args.bundle, args.narrator, out, world_model=args.with_world_model)
         else:
             Bundle.halved(args.bundle, out)
     except BundleError as e:

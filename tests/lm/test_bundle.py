@@ -150,6 +150,17 @@ def test_set_narrator_swaps_the_narrator_and_keeps_the_verifier(tiny_bundle, tmp
     with pytest.raises(BundleError, match="another world model"):
         Bundle.with_narrator(tiny_bundle, narrated, tmp_path / "refused")
     assert not (tmp_path / "refused").exists()
+    # a re-trained world model comes with its narrator: both replace the bundle's, the verifier stays
+    both = tmp_path / "both"
+    assert forewarn(["bundle", "set-narrator", "--bundle", str(tiny_bundle), "--narrator", str(narrated),
+                     "--with-world-model", "--out", str(both)]) == 0
+    new = Bundle.load(both, device="cpu")
+    retrained = load_file(str(both / WEIGHTS_FILE))
+    assert retrained.keys() == weights.keys()
+    for name, tensor in weights.items():
+        torch.testing.assert_close(retrained[name], tensor + 1, msg=name)
+    assert new.manifest["world_model"] == Bundle.read_manifest(narrated)["world_model"]
+    torch.testing.assert_close(new.verifier.judge(task, narrations), old.verifier.judge(task, narrations))
 
 
 def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_bundle, tmp_path):
