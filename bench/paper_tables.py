@@ -105,7 +105,8 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
     methods = list(dict.fromkeys(r["method"] for r in steer_rows))
     specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
     header = " | ".join(f"{s} ({sp})" for s, sp in specs)
-    out = [f"# {task}: steering success (trials per cell as given, seed {meta['seed']}, "
+    bundle = f" with {meta['bundle_id']}" if meta.get("bundle_id") else ""
+    out = [f"# {task}: steering success{bundle} (trials per cell as given, seed {meta['seed']}, "
            f"N={meta['samples']} plans -> K={DEFAULT_K}"
            f"{'' if meta.get('weigh_outcomes', True) else '; FOREWARN chooses by the narrations alone'})", "",
            f"| method | {header} |",
@@ -151,8 +152,10 @@ def main() -> int:
     p.add_argument("--deadline-ms", type=float, default=60_000, help="per steer request (60 s at most)")
     p.add_argument("--no-weigh-outcomes", action="store_true",
                    help="choose by each mode's own narration only (the ablation of weigh_outcomes)")
+    p.add_argument("--results", help="file stem under bench/results (default paper_tables_TASK)")
     args = p.parse_args()
 
+    from models.bundle import Bundle
     from sim.spec import shipped_specs
 
     specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
@@ -171,14 +174,17 @@ def main() -> int:
         service.stop()
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
-    meta = {"task": args.task, "bundle": str(args.bundle), "trials": args.trials, "seed": args.seed, "samples": 100,
+    manifest = Bundle.read_manifest(args.bundle)
+    meta = {"task": args.task, "bundle": str(args.bundle), "bundle_id": f"{manifest['name']}@{manifest['id']}",
+            "trials": args.trials, "seed": args.seed, "samples": 100,
             "machine": f"{os.cpu_count()} CPU cores", "torch_threads": args.torch_threads,
             "weigh_outcomes": not args.no_weigh_outcomes}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"paper_tables_{args.task}.json").write_text(
+    stem = args.results or f"paper_tables_{args.task}"
+    (RESULTS / f"{stem}.json").write_text(
         json.dumps({"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows}, indent=1))
     md = markdown(args.task, steer_rows, monitor_rows, meta)
-    (RESULTS / f"paper_tables_{args.task}.md").write_text(md)
+    (RESULTS / f"{stem}.md").write_text(md)
     print(md)
     return 0
 
