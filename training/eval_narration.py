@@ -68,16 +68,70 @@ def training_data(bundle, override: Path | None = None) -> Path | str:
 def fit_ceiling_probe(bundle, train_data: Path, oracle: bool):
     """The probe on the train split of the bundle's training data, its weight decay chosen on the
     validation split; it records those episodes so that scoring it on one of them fails."""
+    training = bundle.manifest.get("training") or {}
+    split_seed = int(training.get("split_seed", training.get("seed", 0)))
+    return fit_world_model_probe(bundle.world_model, train_data, split_seed, oracle)
+
+
+def fit_world_model_probe(world_model, train_data: Path, split_seed: int, oracle: bool):
     from models.backbone import sha256_file
     from training.latent_probe import fit_probe
     from training.vqa import build_vqa
 
-    training = bundle.manifest.get("training") or {}
-    split_seed = int(training.get("split_seed", training.get("seed", 0)))
-    sets = build_vqa(train_data, bundle.world_model, oracle=oracle, split_seed=split_seed, splits=("train", "val"))
+    sets = build_vqa(train_data, world_model, oracle=oracle, split_seed=split_seed, splits=("train", "val"))
     train, val = sets["train"], sets["val"]
     return fit_probe(train.latents, train.categories, val.latents, val.categories,
                      seen={sha256_file(train_data): set(train.episodes) | set(val.episodes)})
+
+
+@torch.no_grad()
+def ceiling_report(world_model_dir: Path, train_data: Path, data: Path | None = None, split_seed: int = 0) -> dict:
+    """What one world model's latents carry of the outcome, before any narrator is trained on it: the
+    latent probe fitted on the train split of its training data, scored on imagined and on posterior
+    latents of `data`'s every episode (a file it never saw) or, without `data`, of the test split."""
+    from models.backbone import sha256_file
+    from models.world_model import WorldModel
+    from training.data import dataset_splits, load_episodes
+    from training.vqa import window_latents, windows
+
+    wm = WorldModel.load(world_model_dir)
+    if data is not None and sha256_file(data) == sha256_file(train_data):
+        raise ValueError(f"{data}: this is the training data; leave out --data to score its test split")
+    episodes = (load_episodes(data, list(wm.cfg.cameras)) if data is not None else
+                dataset_splits(load_episodes(train_data, list(wm.cfg.cameras)), split_seed)["test"])
+    ws = windows(episodes)
+    scored = data or train_data
+    out = {"world_model": str(world_model_dir), "train_data": str(train_data), "split_seed": split_seed,
+           "data": str(scored), "episodes": "all" if data is not None else "test", "windows": len(ws)}
+    for kind in LATENT_KINDS:
+        probe = fit_world_model_probe(wm, train_data, split_seed, oracle=kind == "oracle")
+        probe.check_unseen(sha256_file(scored), [w.episode.name for w in ws])
+        out[kind] = {**_scores(ws, probe.predict(window_latents(wm, ws, oracle=kind == "oracle"))),
+                     "weight_decay": probe.decay}
+    return out
+
+
+def ceiling_markdown(reports: list[dict]) -> str:
+    r0 = reports[0]
+    classes = sorted({c for r in reports for k in LATENT_KINDS for c in r[k]["counts"]})
+    lines = [f"# Latent-probe ceiling of world models ({r0['windows']} windows of {Path(r0['data']).name}, "
+             f"{r0['episodes']} episodes; probe fitted on the train split of {Path(r0['train_data']).name})", "",
+             "| world model | latents | accuracy | " + " | ".join(f"{c} ({r0['imagined']['counts'].get(c, 0)})"
+                                                          for c in classes) + " |",
+             "|---|---|---|" + "---|" * len(classes)]
+    for r in reports:
+        for kind, words in LATENT_KINDS.items():
+            per = r[kind]["per_category"]
+            lines.append(f"| {r['world_model']} | {words} | {r[kind]['gt_accuracy']:.3f} | "
+                         + " | ".join(f"{per[c]:.2f}" if c in per else "-" for c in classes) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_ceiling(args) -> dict:
+    reports = [ceiling_report(p, args.train_data, args.data, args.split_seed) for p in args.world_model]
+    markdown = ceiling_markdown(reports)
+    print(markdown)
+    return {"world_models": reports, "markdown": markdown}
 
 
 @torch.no_grad()

@@ -16,7 +16,7 @@ import torch
 
 from models.options import DEFAULT_K
 from models.verifiers.local import LocalVerifier
-from training.eval_narration import EPISODE_SETS, run_narration
+from training.eval_narration import EPISODE_SETS, run_ceiling, run_narration
 
 # ------------------------------------------------------------------------------------- choice / judge
 
@@ -241,6 +241,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     na.add_argument("--train-data", type=Path, help="the bundles' training data, for the latent probe's fit "
                     "(default: the file bundle.json names)")
     na.add_argument("--no-probe", dest="probe", action="store_false", help="leave out the latent-probe ceiling")
+    ce = sub.add_parser("ceiling", help="what world models' latents carry of the outcome, before a narrator: "
+                        "the latent probe on imagined and posterior latents")
+    ce.add_argument("--world-model", type=Path, nargs="+", required=True, help="world model directories")
+    ce.add_argument("--train-data", type=Path, required=True,
+                    help="their training data: the probe is fitted on its train split only")
+    ce.add_argument("--data", type=Path, help="score every episode of this file, one they never trained on "
+                    "(default: the training data's test split)")
+    ce.add_argument("--split-seed", type=int, default=0, help="the world models' train/val/test split seed")
     se = sub.add_parser("sensitivity", help="does the verifier's choice flip when the task flips (held-out pairs)")
     src = se.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
@@ -260,7 +268,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     rq.add_argument("--combinations", type=int, default=8, help="candidate sets per item and view")
     rq.add_argument("--data", type=Path, help="also score the bundle's narrator's own narrations of this "
                     "dataset's held-out test windows (the bundle's training data)")
-    for s in (ch, lat, na, se, rq):
+    for s in (ch, lat, na, ce, se, rq):
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
         s.add_argument("--threads", type=int, help="torch CPU threads")
@@ -272,7 +280,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     from training import requirements_eval, sensitivity
 
-    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "sensitivity": sensitivity.run,
+    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "ceiling": run_ceiling,
+            "sensitivity": sensitivity.run,
             "requirements": requirements_eval.run}
     try:
         result = runs[args.what](args)

@@ -172,6 +172,34 @@ def test_the_ceiling_probe_fails_when_a_scored_test_window_reached_its_fit(train
         narration_report(leaky, dataset)
 
 
+def test_eval_ceiling_scores_a_world_model_alone_on_windows_its_probe_never_saw(dataset, world_model_dir, tmp_path,
+                                                                              capsys):
+    from training import evaluate
+    from training.data import dataset_splits, load_episodes
+
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    out = tmp_path / "ceiling.json"
+    args = parser.parse_args(["ceiling", "--world-model", str(world_model_dir), "--train-data", str(dataset),
+                              "--json", str(out)])
+    assert evaluate.run(args) == 0
+    report = json.loads(out.read_text())["world_models"][0]
+    test = dataset_splits(load_episodes(dataset), 0)["test"]
+    assert report["episodes"] == "test" and report["windows"] == len(windows(test))
+    for kind in ("imagined", "oracle"):
+        assert sum(report[kind]["counts"].values()) == report["windows"] and 0.0 <= report[kind]["gt_accuracy"] <= 1.0
+    assert "| posterior latents |" in out.with_suffix(".md").read_text()
+    # another file is scored whole; the training data itself is refused (its train split is in the fit)
+    other = write_dataset(tmp_path / "other.hdf5", episodes=4, seed=5)
+    whole = evaluate.run(parser.parse_args(["ceiling", "--world-model", str(world_model_dir), "--train-data",
+                                            str(dataset), "--data", str(other)]))
+    assert whole == 0 and "4 windows of other.hdf5, all episodes" in capsys.readouterr().out
+    refused = parser.parse_args(["ceiling", "--world-model", str(world_model_dir), "--train-data", str(dataset),
+                                 "--data", str(dataset)])
+    assert evaluate.run(refused) == 2
+    assert "this is the training data" in capsys.readouterr().err
+
+
 def narrator_args(dataset, world_model_dir, tiny_bundle, out, *extra):
     parser = argparse.ArgumentParser()
     train_narrator.add_arguments(parser)
