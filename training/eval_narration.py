@@ -95,17 +95,18 @@ def ceiling_report(world_model_dir: Path, train_data: Path, data: Path | None = 
     from training.vqa import window_latents, windows
 
     wm = WorldModel.load(world_model_dir)
-    if data is not None and sha256_file(data) == sha256_file(train_data):
+    scored = data or train_data
+    scored_sha = sha256_file(scored)  # hashed once: the files run to hundreds of MB
+    if data is not None and scored_sha == sha256_file(train_data):
         raise ValueError(f"{data}: this is the training data; leave out --data to score its test split")
     episodes = (load_episodes(data, list(wm.cfg.cameras)) if data is not None else
                 dataset_splits(load_episodes(train_data, list(wm.cfg.cameras)), split_seed)["test"])
     ws = windows(episodes)
-    scored = data or train_data
     out = {"world_model": str(world_model_dir), "train_data": str(train_data), "split_seed": split_seed,
            "data": str(scored), "episodes": "all" if data is not None else "test", "windows": len(ws)}
     for kind in LATENT_KINDS:
         probe = fit_world_model_probe(wm, train_data, split_seed, oracle=kind == "oracle")
-        probe.check_unseen(sha256_file(scored), [w.episode.name for w in ws])
+        probe.check_unseen(scored_sha, [w.episode.name for w in ws])
         out[kind] = {**_scores(ws, probe.predict(window_latents(wm, ws, oracle=kind == "oracle"))),
                      "weight_decay": probe.decay}
     return out

@@ -120,12 +120,19 @@ def test_train_narrator_writes_a_bundle_that_loads_and_narrates(trained_bundle):
     assert len(text) == 2 and all(isinstance(t, str) for t in text)
 
 
-def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path,
-                                                                             capsys):
+def eval_parser() -> argparse.ArgumentParser:
     from training import evaluate
 
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)
+    return parser
+
+
+def test_eval_narration_scores_the_bundles_test_episodes_for_both_latent_kinds(trained_bundle, dataset, tmp_path,
+                                                                             capsys):
+    from training import evaluate
+
+    parser = eval_parser()
     out = tmp_path / "narration.json"
     args = parser.parse_args(["narration", "--bundle", str(trained_bundle), "--data", str(dataset),
                               "--json", str(out)])
@@ -177,8 +184,7 @@ def test_eval_ceiling_scores_a_world_model_alone_on_windows_its_probe_never_saw(
     from training import evaluate
     from training.data import dataset_splits, load_episodes
 
-    parser = argparse.ArgumentParser()
-    evaluate.add_arguments(parser)
+    parser = eval_parser()
     out = tmp_path / "ceiling.json"
     args = parser.parse_args(["ceiling", "--world-model", str(world_model_dir), "--train-data", str(dataset),
                               "--json", str(out)])
