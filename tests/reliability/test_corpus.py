@@ -31,6 +31,21 @@ def test_the_corpus_has_at_least_30_kinds_with_distinct_names():
     assert len({c.name for c in CASES}) == len(CASES)
 
 
+def zenoh_query(zsession, key: str, payload: bytes, content_type: str) -> list:
+    """The replies to one zenoh query, asked once more when zenoh itself gave up waiting (its own
+    "Timeout" reply error, not a problem document): zenoh's routing can lose the final reply of a
+    queryable that also publishes (eclipse-zenoh/zenoh#1409; seen once in CI), which is not what
+    this corpus tests. A server that never answers still fails, twice."""
+    def ask() -> list:
+        return list(zsession.get(key, payload=payload, timeout=20, encoding=zenoh.Encoding(content_type),
+                                 attachment=AUTH["Authorization"]))
+
+    replies = ask()
+    if len(replies) == 1 and replies[0].err is not None and replies[0].err.payload.to_bytes() == b"Timeout":
+        replies = ask()
+    return replies
+
+
 @pytest.mark.parametrize("case, transport", RUNS)
 def test_bad_input_gets_a_4xx_naming_the_field(case, transport, server, bodies, zsession):
     payload = case.build(bodies)
@@ -41,8 +56,7 @@ def test_bad_input_gets_a_4xx_naming_the_field(case, transport, server, bodies, 
         assert r.headers["content-type"].startswith(codec.PROBLEM_JSON)
         problem = r.json()
     else:
-        replies = list(zsession.get(f"forewarn/rel-main/{case.endpoint}", payload=payload, timeout=20,
-                                    encoding=zenoh.Encoding(case.content_type), attachment=AUTH["Authorization"]))
+        replies = zenoh_query(zsession, f"forewarn/rel-main/{case.endpoint}", payload, case.content_type)
         assert len(replies) == 1 and replies[0].ok is None, "expected exactly one reply_err"
         assert str(replies[0].err.encoding).startswith(codec.PROBLEM_JSON)
         problem = json.loads(replies[0].err.payload.to_bytes())
