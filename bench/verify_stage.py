@@ -1,8 +1,8 @@
 """The verify stage at K candidates, per reading of the cross-encoder (models/verifiers/cross_encoder.py
 REQUIREMENTS), measured in one run on the same requests: each is one request as the engine verifies it
 alone (check_many of one task and K narrations, the violated requirements named at the default
-threshold), beside today's stage (the task read whole, judge_many: no requirement named), the task
-drawn from the requirement items and the
+threshold), beside today's stage (todays_stage: the K pairs of the task read whole in one encoder pass,
+no requirement named, no pair deduplicated), the task drawn from the requirement items and the
 sensitivity pairs, the narrations the simulator's phrasings of one phase (a steer decision's
 candidates: grasp, pick or place) or of a whole Fork episode (a text /verify of two-sentence
 narrations). Readings are interleaved request by request, so a busy machine slows them alike. Writes
@@ -48,15 +48,25 @@ def requests(k: int, seed: int, n: int) -> list[tuple[str, str, list[str]]]:
 TODAY = "today: whole, judged"
 
 
+def todays_stage(verifier: CrossEncoder, task: str, narrations: list[str]) -> torch.Tensor:
+    """The stage before requirements were checked, kept fixed as the baseline: the task read whole with
+    each of the K narrations, all K pairs in one encoder pass."""
+    with torch.inference_mode():
+        return verifier.logits([task] * len(narrations), narrations).sigmoid()
+
+
 def measure(verifier: CrossEncoder, reqs, repeats: int) -> dict[str, dict[str, list[float]]]:
+    verifier.eval()
     times = {r: {"one phase": [], "episode": []} for r in (TODAY, *REQUIREMENTS)}
     for _ in range(repeats):
         for kind, task, narrations in reqs:
             for reading in times:
-                verifier.requirements = "whole" if reading == TODAY else reading
-                call = verifier.judge_many if reading == TODAY else verifier.check_many
                 t0 = time.perf_counter()
-                call([(task, narrations)])
+                if reading == TODAY:
+                    todays_stage(verifier, task, narrations)
+                else:
+                    verifier.requirements = reading
+                    verifier.check_many([(task, narrations)])
                 times[reading][kind].append((time.perf_counter() - t0) * 1000)
     return times
 

@@ -175,14 +175,16 @@ class CrossEncoder(nn.Module, Verifier):
             sizes.append(len(cands))
         if not tasks:
             return []
+        # each distinct pair once: a decision's candidates often share a narration, or a sentence of one
+        distinct = {pair: i for i, pair in enumerate(dict.fromkeys(zip(tasks, narrations, strict=True)))}
         was_training = self.training
         self.eval()
         try:
             with torch.inference_mode():
-                out = self.logits(tasks, narrations).float().cpu()
+                out = self.logits([t for t, _ in distinct], [n for _, n in distinct]).float().cpu()
         finally:
             self.train(was_training)
-        return list(out.split(sizes))
+        return list(out[torch.tensor([distinct[pair] for pair in zip(tasks, narrations)])].split(sizes))
 
     def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True
                          ) -> list[tuple[tuple[str, ...], torch.Tensor]]:

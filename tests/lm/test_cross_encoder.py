@@ -44,6 +44,20 @@ def test_one_pass_gives_both_answers(trained_dir):
         model.judge("  ", CANDS)
 
 
+def test_a_narration_shared_by_candidates_is_encoded_once_and_scored_as_alone(trained_dir):
+    _, model = trained_dir
+    rows = []
+    hook = model.encoder.register_forward_hook(lambda _m, args, kwargs, _out: rows.append(kwargs["input_ids"].shape[0]),
+                                               with_kwargs=True)
+    try:
+        p = model.judge(TASK, [CANDS[0], CANDS[1], CANDS[0], CANDS[0]])
+    finally:
+        hook.remove()
+    assert rows == [2]  # four candidates, two distinct narrations: one pass of two pairs
+    alone = torch.cat([model.judge(TASK, [c]) for c in CANDS])
+    torch.testing.assert_close(p, alone[[0, 1, 0, 0]], rtol=1e-4, atol=1e-5)
+
+
 def test_a_bundle_serves_its_cross_encoder_stored_as_float16(trained_dir, tiny_bundle, tmp_path):
     out, model = trained_dir
     bundle_dir = Bundle.with_cross_encoder(tiny_bundle, out, tmp_path / "with_ce")
