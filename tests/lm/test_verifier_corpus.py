@@ -26,6 +26,7 @@ PAPER_CLAUSES = ("serve the cup of water to the guest", "handle is covered with 
 def test_the_paper_descriptions_are_not_in_the_training_corpus():
     descriptions = {json.loads(p.read_text())["description"] for p in SPECS.glob("*.json")}
     texts = [j.task for j in judge_items("train", 3000, 0)] + [c.task for c in choice_items("train", 500, 0)]
+    texts += [r.task for r in requirement_items("train", 3000, 0, ("cup", "fork"), 0.5)]
     assert not descriptions & set(texts)
     assert not [t for t in texts if any(clause in t for clause in PAPER_CLAUSES)]
 
