@@ -186,20 +186,22 @@ class CrossEncoder(nn.Module, Verifier):
             self.train(was_training)
         return list(out[torch.tensor([distinct[pair] for pair in zip(tasks, narrations)])].split(sizes))
 
-    def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True
+    def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True, last_unscored: bool = False
                          ) -> list[tuple[tuple[str, ...], torch.Tensor]]:
         """Per item (its requirements: the clauses, or the task whole; p [K, R] of each narration under
         each), in one pass; a narration's p under a requirement is its lowest sentence's unless read whole.
-        `courtesy=False`: by clause, without the clauses that ask nothing ("Please", "Thanks!")."""
+        `courtesy=False`: by clause, without the clauses that ask nothing ("Please", "Thanks!").
+        `last_unscored`: the last of several requirements is named but not scored (p [K, R - 1])."""
         for task, cands in items:
             check_options(task, cands)
         reads = [_requirements(task, courtesy) if by_clause else ((task.strip(),), (task.strip(),))
                  for task, _ in items]
+        scored_texts = [texts[:-1] if last_unscored and len(texts) > 1 else texts for _, texts in reads]
         pieces = [[self._pieces(n) for n in cands] for _, cands in items]
-        rows = [(text, [s for ss in each for s in ss]) for (_, texts), each in zip(reads, pieces, strict=True)
+        rows = [(text, [s for ss in each for s in ss]) for texts, each in zip(scored_texts, pieces, strict=True)
                 for text in texts]
         scored, out, offset = self._scored(rows), [], 0
-        for (names, texts), each in zip(reads, pieces, strict=True):
+        for (names, _), texts, each in zip(reads, scored_texts, pieces, strict=True):
             per_text = [torch.stack([x.min() for x in row.split([len(ss) for ss in each])])
                         for row in scored[offset:offset + len(texts)]]
             out.append((names, torch.stack(per_text, -1).sigmoid()))
@@ -237,12 +239,13 @@ class CrossEncoder(nn.Module, Verifier):
                    for (task, _), p in zip(items, p_success, strict=True)]
         # the second pass reads, of each failing narration, only the sentences the task failed (the phase
         # where the violation is: a release sentence does not break a requirement on the grasp it passed),
-        # under the clauses that ask something (not "Please", "Thanks!"); the lowest names itself
+        # under the clauses that ask something (not "Please", "Thanks!") but the last: the lowest names
+        # itself if it is below the threshold; if none is, the task failed on the last one
         asked = [n for n, f in enumerate(failing) if f]
         failed = [[" ".join(x for x, q in zip(scored[n][0][k], scored[n][1][k].tolist(), strict=True) if q < threshold)
                    for k in failing[n]] for n in asked]
         second = self._per_requirement([(items[n][0], f) for n, f in zip(asked, failed, strict=True)], True,
-                                       courtesy=False)
+                                       courtesy=False, last_unscored=True)
         by_clause = dict(zip(asked, second, strict=True))
         out = []
         for n, ((task, cands), p) in enumerate(zip(items, p_success, strict=True)):
@@ -250,7 +253,7 @@ class CrossEncoder(nn.Module, Verifier):
                 out.append(Checked((task.strip(),), p, [task.strip() if x < threshold else None for x in p.tolist()]))
                 continue
             names, p_clause = by_clause[n]
-            blamed = dict(zip(failing[n], _lowest(names, p_clause, torch.zeros(len(p_clause)), threshold), strict=True))
+            blamed = dict(zip(failing[n], _violated(names, p_clause, threshold), strict=True))
             out.append(Checked(split(task).clauses, p, [blamed.get(k) for k in range(len(cands))]))
         return out
 
@@ -266,6 +269,14 @@ def _requirements(task: str, courtesy: bool = True) -> tuple[tuple[str, ...], tu
     keep = [i for i, (c, t) in enumerate(zip(req.clauses, req.texts, strict=True))
             if courtesy or c == t or not is_filler(c)]
     return tuple(req.clauses[i] for i in keep), tuple(req.texts[i] for i in keep)
+
+
+def _violated(names: Sequence[str], p: torch.Tensor, threshold: float) -> list[str]:
+    """Per failing narration (p [K, R - 1] under all requirements but the last): the lowest one where it is
+    below the threshold, else the last, the one left."""
+    lowest = p.min(-1)
+    return [names[int(i)] if float(x) < threshold else names[-1]
+            for i, x in zip(lowest.indices, lowest.values, strict=True)]
 
 
 def _lowest(names: Sequence[str], p: torch.Tensor, p_success: torch.Tensor, threshold: float) -> list[str | None]:
