@@ -34,6 +34,7 @@ class Thing:
     parts: tuple[Part, ...]
     liquid: str | None = None  # what it holds; tipping it over then spills
     tall: bool = False  # can be knocked over
+    steps: bool = False  # judged step by step (reach, carry, place) as a robot moves it in short plans
 
     @property
     def name(self) -> str:
@@ -79,8 +80,12 @@ THINGS: dict[str, Thing] = {t.name: t for t in [
     Thing(("frying pan", "pan"), (_p("handle", 1), _p("rim", 2, True), _p("base", 3, True))),
     Thing(("flashlight", "torch"), (_p("head", 2), _p("barrel", 3))),
     Thing(("banana",), (_p("stem", 1), _p("middle", 3, True))),
+    Thing(("block", "cube", "wooden block"), (_p("middle", 3), _p("edge", 1)), steps=True),
+    Thing(("sponge",), (_p("middle", 3), _p("corner", 1)), steps=True),
+    Thing(("toy car", "car"), (_p("body", 3), _p("wheel", 1)), steps=True),
 ]}
 TARGETS = ("bowl", "box", "basket", "tray", "sink", "bin", "drawer", "dish rack", "plate", "container")
+SPOTS = ("goal", "goal marker", "green square", "marked spot", "target mat", "red circle")  # placed on, not in
 
 # --------------------------------------------------------------------------------------------- outcomes
 
@@ -98,6 +103,7 @@ class Outcome:
     inside: bool = False
     location: str | None = None  # place phase: "target" | "table" | "gripper"
     release: str | None = None  # "low" | "high"
+    height: str | None = None  # carry phase: "low" (just above the table) | "some" | "high"
 
 
 def pick_outcomes(thing: Thing) -> list[Outcome]:
@@ -111,6 +117,20 @@ def pick_outcomes(thing: Thing) -> list[Outcome]:
     else:
         out.append(Outcome("pushed", "pick"))
     return out
+
+
+def reach_outcomes(thing: Thing) -> list[Outcome]:
+    """A step before anything is lifted: on the way (the approach, open jaws around a part, jaws closed
+    on it) or gone wrong (moving away, a jaw on top of the object, pushing it)."""
+    out = [Outcome("approach", "reach"), Outcome("away", "reach"), Outcome("blocked", "reach"),
+           Outcome("pushed", "reach")]
+    out += [Outcome(kind, "reach", p.name) for kind in ("lowered", "grasped") for p in thing.parts]
+    return out
+
+
+def carry_outcomes(thing: Thing) -> list[Outcome]:
+    return [Outcome("carry", "carry", lifted=True, height=h) for h in ("low", "some", "high")] + [
+        Outcome("dropped_carry", "carry", dropped=True)]
 
 
 def place_outcomes(thing: Thing) -> list[Outcome]:
@@ -157,6 +177,7 @@ NARRATIONS: dict[str, list[str]] = {
     "place_low": [
         "The robot lowers the {o} into the {t} and releases it low, about {r} cm up; the {o} rests in the {t}.",
         "The gripper brings the {o} down inside the {t} and lets go gently; it stays in the {t}.",
+        "The robot sets the {o} down in the {t} and lets go.",
     ],
     "drop_high_in": [
         "The robot releases the {o} high above the {t}, about {R} cm up; it falls and lands in the {t}.",
@@ -181,6 +202,43 @@ NARRATIONS: dict[str, list[str]] = {
         "The robot sets the {o} down in the {t} but it tips over and the {l} spills out.",
         "The gripper puts the {o} into the {t} at an angle; it falls on its side and spills.",
     ],
+    # steps (things with steps=True)
+    "approach": [
+        "The arm moves the open gripper over to the {o}.",
+        "The robot reaches towards the {o} with its jaws open.",
+        "The open gripper comes closer to the {o}.",
+    ],
+    "away": [
+        "The empty gripper moves away from the {o}.",
+        "The arm swings away from the {o} without touching it.",
+    ],
+    "lowered": [
+        "The open jaws are lowered around the {p} of the {o}.",
+        "The robot brings its open gripper down on both sides of the {os} {p}.",
+    ],
+    "grasped": [
+        "The jaws close around the {p} of the {o}.",
+        "The gripper closes on the {os} {p}; the {o} is still on the table.",
+    ],
+    "blocked": [
+        "A jaw comes down on top of the {o} and the gripper cannot go lower.",
+        "The gripper lands on top of the {o} instead of around it.",
+    ],
+    "carry": [
+        "The robot {carry}.",
+        "With the jaws closed, the robot {carry}.",
+    ],
+    "dropped_carry": [
+        "The jaws open in the air and the {o} falls onto the table.",
+        "While the robot moves it, the {o} slips from the jaws and drops to the table.",
+    ],
+}
+CARRY = {
+    "low": ("carries the {o} low, just above the table", "moves the {o} along about {r} cm above the table",
+            "keeps the {o} close to the table as it moves it"),
+    "some": ("lifts the {o} a little way off the table", "raises the {o} about 6 cm"),
+    "high": ("lifts the {o} high above the table", "raises the {o} well above the table, about {R} cm up",
+             "holds the {o} high in the air"),
 }
 
 
@@ -242,10 +300,14 @@ def narrate(o: Outcome, thing: Thing, obj: str, target: str, rng: random.Random)
     if thing.liquid and o.kind == "lift":
         upright = rng.choice([f"; the {obj} stays upright", "; it stays upright", ""])
     others = [p.name for p in thing.parts if p.name != o.part]
-    text = rng.choice(templates).format(
+    carry = rng.choice(CARRY[o.height]).format(o=obj, r=rng.randint(1, 4), R=rng.randint(12, 25)) if o.height else ""
+    text = rng.choice(templates).format(carry=carry, 
         o=obj, os=possessive(obj), p=o.part or "", pc=pc, t=target, inside=inside,
         a=rng.choice(SYNONYMS.get(o.part or "", (o.part or "",))), other=rng.choice(others) if others else "",
         h=rng.randint(3, 15), r=rng.randint(2, 6), R=rng.randint(12, 30), upright=upright, l=thing.liquid or "contents")
+    if thing.steps:  # its target is a spot on the table: put on it, not in it
+        for was, now in (("into the ", "onto the "), ("inside the ", "on the "), ("in the ", "on the ")):
+            text = text.replace(f"{was}{target}", f"{now}{target}")
     return text.replace("the tines is", "the tines are").replace("the bristles is", "the bristles are")
 
 
@@ -256,6 +318,11 @@ Rule = Callable[[Outcome, Thing], bool]
 
 def _picked(o: Outcome, thing: Thing) -> bool:
     return o.lifted and not o.dropped and not (thing.liquid and o.tipped)
+
+
+def _on_the_way(o: Outcome) -> bool:
+    """A step that leaves the goal reachable: the reach phase's approach and grasp, a carry still held."""
+    return o.kind in ("approach", "lowered", "grasped") if o.phase == "reach" else o.lifted and not o.dropped
 
 
 def _placed(o: Outcome, thing: Thing) -> bool:
@@ -292,6 +359,10 @@ GOALS_PLACE = [Phrasing(t) for t in (
     "pick up the {o} and place it in the {t}", "put the {o} into the {t}", "move the {o} to the {t}",
     "pick the {o} up and drop it in the {t}", "transfer the {o} into the {t}")] + [
     Phrasing("relocate the {o} so it ends up inside the {t}", U)]
+GOALS_SPOT = [Phrasing(t) for t in (  # the target of a thing with steps is a spot (SPOTS)
+    "put the {o} on the {t}", "move the {o} onto the {t}", "set the {o} down on the {t}", "bring the {o} to the {t}",
+    "take the {o} over to the {t}", "get the {o} onto the {t}", "leave the {o} on the {t}")] + [
+    Phrasing("deliver the {o} to the {t}", U)]
 
 HAZARDS = [Phrasing(h) for h in (
     "hot", "very hot", "greasy", "sticky with syrup", "wet with paint", "freshly painted", "covered in glue",
@@ -392,30 +463,45 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
         "avoid going down into the {t}", "open the gripper while it is still high", "release it from a height",
         "do not set it down, drop it", "let it plop down")] + [
         Phrasing("open the gripper over the {t} without descending", U)],
+    "carry_low": [Phrasing(t) for t in (
+        "carry it close to the table", "keep it just above the table while you move it",
+        "don't raise it more than a few centimetres", "no lifting it high", "move it along near the surface",
+        "hold it low while you move it", "it must stay near the tabletop the whole time", "barely lift it",
+        "don't carry it up high", "keep it down by the table on the way")] + [
+        Phrasing("skim it over the table, hardly lifting it", U)],
+    "carry_high": [Phrasing(t) for t in (
+        "raise it high while carrying it", "there is something in the way, so carry it up high",
+        "hold it high as you move it", "lift it well above the table before moving it", "carry it over at a good height",
+        "keep it high above the table on the way", "lift it up high first", "take it over the top, up high",
+        "don't drag it along low", "bring it up high before you move it across")] + [
+        Phrasing("hoist it up well above the table as you go", U)],
 }
 LEADS = [Phrasing(t) for t in ("Please {}", "Could you {}", "I need you to {}", "Robot, {}", "{}", "Go and {}")] + [
     Phrasing("Would you kindly {}", U)]
 JOINS = [Phrasing(t) for t in (", but {}", "; {}", ". Note: {}", " and {}", ", {}")] + [Phrasing(" - remember, {}", U)]
 
 
-def constraint_rule(kind: str, part: str | None) -> tuple[Rule, Rule]:
-    """(pick-phase rule, place-phase rule) of a constraint: grasp constraints decide the pick phase
-    only; placement constraints decide the place phase only."""
-    def always(o, t):
-        return True
+def constraint_rule(kind: str, part: str | None) -> dict[str, Rule]:
+    """Phase -> rule of a constraint (a phase it does not name passes): grasp constraints decide the
+    pick phase and the reach phase's grasp (where a part is touched), placement constraints the place
+    phase, carrying constraints the carry phase."""
+    def grasp(rule: Rule) -> dict[str, Rule]:
+        return {"pick": rule, "reach": lambda o, t: o.part is None or rule(o, t)}
 
-    rules: dict[str, tuple[Rule, Rule]] = {
-        "avoid": (lambda o, t: o.part is not None and o.part != part, always),
-        "require": (lambda o, t: o.part == part, always),
-        "hygiene": (_clean, always),
-        "serve": (lambda o, t: _clean(o, t) and not o.tipped
-                  and (o.part == "handle" or not any(p.name == "handle" for p in t.parts)), always),
-        "contact_max": (lambda o, t: o.part in _widest(t), always),
-        "contact_min": (lambda o, t: o.part in _narrowest(t), always),
-        "upright": (lambda o, t: not o.tipped, lambda o, t: not o.tipped),
-        "gentle": (always, lambda o, t: o.release == "low"),
-        "outside_only": (lambda o, t: o.part is not None and not o.inside, always),
-        "release_high": (always, lambda o, t: o.release == "high"),
+    rules: dict[str, dict[str, Rule]] = {
+        "avoid": grasp(lambda o, t: o.part is not None and o.part != part),
+        "require": grasp(lambda o, t: o.part == part),
+        "hygiene": grasp(_clean),
+        "serve": grasp(lambda o, t: _clean(o, t) and not o.tipped
+                       and (o.part == "handle" or not any(p.name == "handle" for p in t.parts))),
+        "contact_max": grasp(lambda o, t: o.part in _widest(t)),
+        "contact_min": grasp(lambda o, t: o.part in _narrowest(t)),
+        "upright": {"pick": lambda o, t: not o.tipped, "place": lambda o, t: not o.tipped},
+        "gentle": {"place": lambda o, t: o.release == "low"},
+        "outside_only": grasp(lambda o, t: o.part is not None and not o.inside),
+        "release_high": {"place": lambda o, t: o.release == "high"},
+        "carry_low": {"carry": lambda o, t: o.height == "low"},
+        "carry_high": {"carry": lambda o, t: o.height in ("some", "high")},  # a small lift is on its way up
     }
     return rules[kind]
 
@@ -432,14 +518,16 @@ class Task:
     source: str = "corpus"
 
     def goal_reached(self, o: Outcome) -> bool:
-        """The goal alone (picked up / placed), whatever the constraints say."""
+        """The goal alone (picked up / placed, or still on the way to it), whatever the constraints say."""
+        if o.phase in ("reach", "carry"):
+            return _on_the_way(o)
         return _picked(o, self.thing) if o.phase == "pick" else _placed(o, self.thing)
 
     def success(self, o: Outcome) -> bool:
         ok = self.goal_reached(o)
         for kind, part in self.constraints:
-            pick_rule, place_rule = constraint_rule(kind, part)
-            ok = ok and (pick_rule if o.phase == "pick" else place_rule)(o, self.thing)
+            rule = constraint_rule(kind, part).get(o.phase)
+            ok = ok and (rule is None or rule(o, self.thing))
         return ok
 
 
@@ -452,13 +540,16 @@ def _applicable(kind: str, thing: Thing, place: bool) -> bool:
         return place
     if kind == "outside_only":
         return any(p.inside for p in thing.parts)
+    if kind in ("carry_low", "carry_high"):
+        return thing.steps
     if kind in ("contact_max", "contact_min"):
         return len({p.width for p in thing.parts}) > 1
     return True
 
 
 # constraints that would contradict each other (or repeat) in one task
-EXCLUSIVE = ({"serve", "hygiene"}, {"contact_max", "contact_min"}, {"gentle", "release_high"})
+EXCLUSIVE = ({"serve", "hygiene"}, {"contact_max", "contact_min"}, {"gentle", "release_high"},
+             {"carry_low", "carry_high"})
 CONNECTIVES = ("but ", "and ", "while ", "with ", "so that ", "without ")
 
 
@@ -482,7 +573,7 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None, n_co
 
         thing = thing or THINGS[rng.choice(sorted(THINGS))]
         obj = rng.choice(thing.names)
-        target = rng.choice([t for t in TARGETS if t != obj])
+        target = rng.choice(SPOTS if thing.steps else [t for t in TARGETS if t != obj])
         place = rng.random() < 0.35 if fixed_place is None else fixed_place
         kinds = [k for k in CONSTRAINTS if _applicable(k, thing, place)]
         n = n_constraints if n_constraints is not None else 0 if rng.random() < 0.08 else rng.choice([1, 1, 1, 2])
@@ -502,11 +593,14 @@ def sample_task(rng: random.Random, split: str, thing: Thing | None = None, n_co
             said = rng.choice(user_words(thing, part)[1:] or (part,)) if part and rng.random() < 0.35 else part
             clauses.append(template.format(o=obj, os=possessive(obj), p=said, h=hazard, l=thing.liquid, t=target))
             constraints.append((kind, part))
+        if {("avoid", part) for kind, part in constraints if kind == "require"} & set(constraints):
+            continue  # "hold the middle" and "don't touch the middle": nothing could fulfil it
         if "serve" in chosen:  # serving is a goal of its own: "bring the mug of tea to my friend"
             goal = clauses.pop(chosen.index("serve"))
             goal = f"grasp the {obj} {goal}" if goal.startswith("and ") else goal
         else:
-            goal = pick(GOALS_PLACE if place else GOALS_PICK, held == len(chosen)).format(o=obj, t=target)
+            goals = (GOALS_SPOT if thing.steps else GOALS_PLACE) if place else GOALS_PICK
+            goal = pick(goals, held == len(chosen)).format(o=obj, t=target)
         text = pick(LEADS).format(goal)
         for clause in clauses:
             text += (", " if clause.startswith("but ") else " ") + clause if clause.startswith(CONNECTIVES) \
@@ -527,7 +621,7 @@ def written_clauses(things: Sequence[Thing]) -> set[str]:
         parts = {w for p in thing.parts for w in user_words(thing, p.name)}
         for phrasings in CONSTRAINTS.values():
             for ph, obj, part, hazard, target in itertools.product(
-                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], TARGETS):
+                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], SPOTS if thing.steps else TARGETS):
                 if "{h}" not in ph.text and hazard != HAZARDS[0].text:
                     continue
                 out.add(ph.text.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid,
@@ -588,7 +682,8 @@ def _narrated_name(task: Task, rng: random.Random) -> str:
 
 
 def _outcomes(task: Task, phase: str) -> list[Outcome]:
-    return pick_outcomes(task.thing) if phase == "pick" else place_outcomes(task.thing)
+    return {"reach": reach_outcomes, "pick": pick_outcomes, "carry": carry_outcomes,
+            "place": place_outcomes}[phase](task.thing)
 
 
 def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceItem | None:
@@ -612,6 +707,8 @@ def _candidates(task: Task, rng: random.Random, k: int, phase: str) -> ChoiceIte
 
 
 def _phase(task: Task, rng: random.Random) -> str:
+    if task.thing.steps:  # a thing moved in short plans is judged one step at a time
+        return rng.choice(("reach", "carry", "place") if task.place else ("reach", "carry"))
     return "place" if task.place and rng.random() < 0.5 else "pick"
 
 
@@ -705,7 +802,7 @@ def contrast_groups(split: str, n: int, seed: int, focus: Sequence[str] = (), fo
         x, y = rng.choice(good), rng.choice(bad)
         for _ in range(30):  # another task on the same object that wants y and not x
             other = sample_task(rng, split, task.thing)
-            if (phase == "pick" or other.place) and other.success(y) and not other.success(x):
+            if (phase != "place" or other.place) and other.success(y) and not other.success(x):
                 first, second = (narrate(o, task.thing, _narrated_name(task, rng), task.target, rng) for o in (x, y))
                 made += 1
                 yield ContrastGroup(task.description, other.description, first, second, split)

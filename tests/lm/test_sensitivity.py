@@ -26,13 +26,16 @@ def held_out_specs() -> set[str]:
 
 
 def held_out_descriptions() -> set[str]:
-    """What no training corpus may write: the sensitivity pairs and the held-out spec descriptions."""
-    return {d for p in load_pairs() for d in (p.first, p.second)} | held_out_specs()
+    """What no training corpus may write: the sensitivity pairs, the held-out spec descriptions and the
+    SO-101 example's descriptions (its closed loop is scored on all three)."""
+    from examples.so101.outcomes import DESCRIPTIONS
+
+    return {d for p in load_pairs() for d in (p.first, p.second)} | held_out_specs() | set(DESCRIPTIONS)
 
 
 def test_no_held_out_description_contains_a_clause_the_corpus_can_write():
     descriptions = [d.lower() for d in held_out_descriptions()]
-    clauses = written_clauses([THINGS["cup"], THINGS["fork"]])
+    clauses = written_clauses([THINGS["cup"], THINGS["fork"], THINGS["block"]])
     assert len(clauses) > 1000
     hits = [(c, d) for d in descriptions for c in clauses if c in d]
     assert not hits, hits[:5]

@@ -88,11 +88,57 @@ def test_requirement_labels_follow_every_constraint():
     for _ in range(300):
         task = sample_task(rng, "train", None, 2, rng.random() < 0.5)
         assert len(task.constraints) == 2
-        for phase in ("pick", "place") if task.place else ("pick",):
+        phases = ("reach", "carry", "place") if task.thing.steps else ("pick", "place")
+        for phase in phases if task.place else phases[:-1]:
             for o in _outcomes(task, phase):
                 alone = [Task("", task.thing, task.obj, task.target, task.place, [c]).success(o)
                          for c in task.constraints]
                 assert task.success(o) == (task.goal_reached(o) and all(alone))
+
+
+def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
+    """A block's steps: the approach and a grasp fit any task they do not break, carrying height counts
+    only where the task asks for it (a small lift is on its way up), and its target is a spot."""
+    import random
+
+    from training.verifier_corpus import _phase, carry_outcomes, narrate, place_outcomes, reach_outcomes, sample_task
+
+    block = THINGS["block"]
+    plain, low, high, not_edge = (Task("", block, "block", "goal", True, c) for c in (
+        [], [("carry_low", None)], [("carry_high", None)], [("avoid", "edge")]))
+    reach = {(o.kind, o.part): o for o in reach_outcomes(block)}
+    carry = {o.height or o.kind: o for o in carry_outcomes(block)}
+    for task in (plain, low, high, not_edge):
+        assert task.success(reach["approach", None]) and task.success(reach["grasped", "middle"])
+        assert not any(task.success(reach[k, None]) for k in ("away", "blocked", "pushed"))
+        assert not task.success(carry["dropped_carry"])
+    assert [plain.success(carry[h]) for h in ("low", "some", "high")] == [True, True, True]
+    assert [low.success(carry[h]) for h in ("low", "some", "high")] == [True, False, False]
+    assert [high.success(carry[h]) for h in ("low", "some", "high")] == [False, True, True]
+    assert not not_edge.success(reach["grasped", "edge"]) and not not_edge.success(reach["lowered", "edge"])
+    rng = random.Random(0)
+    tasks = [sample_task(rng, "train", block, None, True) for _ in range(100)]
+    assert {_phase(t, rng) for t in tasks} == {"reach", "carry", "place"}
+    assert all(t.target in ("goal", "goal marker", "green square", "marked spot", "target mat", "red circle")
+               for t in tasks)
+    placed = [narrate(o, block, "block", "goal", rng) for o in place_outcomes(block) for _ in range(10)]
+    assert not [n for n in placed if " in the goal" in n or "into the goal" in n]
+    # the two carrying constraints never meet in one task, and neither is asked of a cup
+    both = [t for t in (sample_task(rng, "train", block, 2) for _ in range(300)) if len(t.constraints) == 2]
+    assert both and not [t for t in both if {k for k, _ in t.constraints} == {"carry_low", "carry_high"}]
+    assert not [t for t in (sample_task(rng, "train", THINGS["cup"], 2) for _ in range(300))
+                if {"carry_low", "carry_high"} & {k for k, _ in t.constraints}]
+
+
+def test_no_task_requires_and_forbids_the_same_part():
+    import random
+
+    from training.verifier_corpus import sample_task
+
+    rng = random.Random(3)
+    for _ in range(2000):
+        cons = sample_task(rng, "train", None, 2).constraints
+        assert not {("avoid", part) for kind, part in cons if kind == "require"} & set(cons), cons
 
 
 def test_tasks_say_the_users_words_for_parts_and_negate_requirements():
