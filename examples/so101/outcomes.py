@@ -18,6 +18,10 @@ DESCRIPTIONS = {
     "lift the block high to clear an obstacle, then place it on the goal":
         lambda states: placed(states) and max(s.rise for s in states) > HIGH,
 }
+# the steps that leave a description reachable: what a verifier should accept of one plan's narration
+ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lift", "lift_high", "carry_low", "place"})
+STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"lift", "lift_high"}, ON_THE_WAY - {"carry_low"}),
+                     strict=True))
 NARRATIONS = {
     "approach": "The arm moves the open gripper over to the block.",
     "away": "The empty gripper moves away from the block.",
