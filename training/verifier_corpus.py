@@ -301,8 +301,8 @@ def narrate(o: Outcome, thing: Thing, obj: str, target: str, rng: random.Random)
         upright = rng.choice([f"; the {obj} stays upright", "; it stays upright", ""])
     others = [p.name for p in thing.parts if p.name != o.part]
     carry = rng.choice(CARRY[o.height]).format(o=obj, r=rng.randint(1, 4), R=rng.randint(12, 25)) if o.height else ""
-    text = rng.choice(templates).format(carry=carry, 
-        o=obj, os=possessive(obj), p=o.part or "", pc=pc, t=target, inside=inside,
+    text = rng.choice(templates).format(
+        carry=carry, o=obj, os=possessive(obj), p=o.part or "", pc=pc, t=target, inside=inside,
         a=rng.choice(SYNONYMS.get(o.part or "", (o.part or "",))), other=rng.choice(others) if others else "",
         h=rng.randint(3, 15), r=rng.randint(2, 6), R=rng.randint(12, 30), upright=upright, l=thing.liquid or "contents")
     if thing.steps:  # its target is a spot on the table: put on it, not in it
@@ -471,7 +471,8 @@ CONSTRAINTS: dict[str, list[Phrasing]] = {
         Phrasing("skim it over the table, hardly lifting it", U)],
     "carry_high": [Phrasing(t) for t in (
         "raise it high while carrying it", "there is something in the way, so carry it up high",
-        "hold it high as you move it", "lift it well above the table before moving it", "carry it over at a good height",
+        "hold it high as you move it", "lift it well above the table before moving it",
+        "carry it over at a good height",
         "keep it high above the table on the way", "lift it up high first", "take it over the top, up high",
         "don't drag it along low", "bring it up high before you move it across")] + [
         Phrasing("hoist it up well above the table as you go", U)],
@@ -620,8 +621,9 @@ def written_clauses(things: Sequence[Thing]) -> set[str]:
     for thing in things:
         parts = {w for p in thing.parts for w in user_words(thing, p.name)}
         for phrasings in CONSTRAINTS.values():
+            targets = SPOTS if thing.steps else TARGETS
             for ph, obj, part, hazard, target in itertools.product(
-                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], SPOTS if thing.steps else TARGETS):
+                    phrasings, thing.names, sorted(parts), [h.text for h in HAZARDS], targets):
                 if "{h}" not in ph.text and hazard != HAZARDS[0].text:
                     continue
                 out.add(ph.text.format(o=obj, os=possessive(obj), p=part, h=hazard, l=thing.liquid,

@@ -184,7 +184,7 @@ class CrossEncoder(nn.Module, Verifier):
                 out = self.logits([t for t, _ in distinct], [n for _, n in distinct]).float().cpu()
         finally:
             self.train(was_training)
-        return list(out[torch.tensor([distinct[pair] for pair in zip(tasks, narrations)])].split(sizes))
+        return list(out[torch.tensor([distinct[pair] for pair in zip(tasks, narrations, strict=True)])].split(sizes))
 
     def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True, last_unscored: bool = False
                          ) -> list[tuple[tuple[str, ...], torch.Tensor]]:
