@@ -121,15 +121,17 @@ def pick_outcomes(thing: Thing) -> list[Outcome]:
 
 def reach_outcomes(thing: Thing) -> list[Outcome]:
     """A step before anything is lifted: on the way (the approach, open jaws around a part, jaws closed
-    on it) or gone wrong (moving away, a jaw on top of the object, pushing it)."""
+    on it) or gone wrong (moving away, a jaw on top of the object, pushing it, open jaws that stay open)."""
     out = [Outcome("approach", "reach"), Outcome("away", "reach"), Outcome("blocked", "reach"),
-           Outcome("pushed", "reach")]
+           Outcome("pushed", "reach"), Outcome("stays_open", "reach")]
     out += [Outcome(kind, "reach", p.name) for kind in ("lowered", "grasped") for p in thing.parts]
     return out
 
 
 def carry_outcomes(thing: Thing) -> list[Outcome]:
-    return [Outcome("carry", "carry", lifted=True, height=h) for h in ("low", "some", "high")] + [
+    """Carried at a height that is settled (low, some, high) or still being set: a lift that has just
+    started (low so far) or one still rising past low."""
+    return [Outcome("carry", "carry", lifted=True, height=h) for h in ("low", "some", "high", "starting", "rising")] + [
         Outcome("dropped_carry", "carry", dropped=True)]
 
 
@@ -142,6 +144,9 @@ def place_outcomes(thing: Thing) -> list[Outcome]:
            Outcome("not_released", "place", location="gripper")]
     if thing.liquid:
         out.append(Outcome("place_tipped", "place", location="target", release="low", tipped=True))
+    if thing.steps:  # the last steps onto a spot: carried there low, or lowered onto it and not yet let go
+        out += [Outcome("place_carried_low", "place", location="target", release="low", height="low"),
+                Outcome("set_down_held", "place", location="target", release="low")]
     return out
 
 
@@ -224,6 +229,18 @@ NARRATIONS: dict[str, list[str]] = {
         "A jaw comes down on top of the {o} and the gripper cannot go lower.",
         "The gripper lands on top of the {o} instead of around it.",
     ],
+    "stays_open": [
+        "The open jaws stay around the {o} and never close on it.",
+        "The gripper waits beside the {o} with its jaws open and does not grip it.",
+    ],
+    "place_carried_low": [
+        "The robot carries the {o} low over to the {t} and sets it down there.",
+        "Keeping it just above the table, the robot moves the {o} to the {t} and puts it down.",
+    ],
+    "set_down_held": [
+        "The robot lowers the {o} onto the {t}, still holding it.",
+        "The gripper brings the {o} down to rest on the {t} and keeps its jaws closed.",
+    ],
     "carry": [
         "The robot {carry}.",
         "With the jaws closed, the robot {carry}.",
@@ -239,6 +256,8 @@ CARRY = {
     "some": ("lifts the {o} a little way off the table", "raises the {o} about 6 cm"),
     "high": ("lifts the {o} high above the table", "raises the {o} well above the table, about {R} cm up",
              "holds the {o} high in the air"),
+    "starting": ("starts lifting the {o} off the table", "begins to raise the {o} from the table"),
+    "rising": ("lifts the {o} higher and higher", "keeps raising the {o}, already well off the table"),
 }
 
 
@@ -501,8 +520,9 @@ def constraint_rule(kind: str, part: str | None) -> dict[str, Rule]:
         "gentle": {"place": lambda o, t: o.release == "low"},
         "outside_only": grasp(lambda o, t: o.part is not None and not o.inside),
         "release_high": {"place": lambda o, t: o.release == "high"},
-        "carry_low": {"carry": lambda o, t: o.height == "low"},
-        "carry_high": {"carry": lambda o, t: o.height in ("some", "high")},  # a small lift is on its way up
+        "carry_low": {"carry": lambda o, t: o.height in ("low", "starting")},  # a lift just started may stay low
+        "carry_high": {"carry": lambda o, t: o.height in ("high", "rising", "starting"),
+                       "place": lambda o, t: o.height != "low"},
     }
     return rules[kind]
 

@@ -122,16 +122,17 @@ class So101:
                         jaw_open=float(jaw), succeeded=bool(e._is_success()))
 
     def snapshot(self) -> tuple:
-        """Everything the package's step changes: the simulator's state and the environment's IK target."""
+        """Everything a step changes: the simulator's state, the environment's IK target and the episode's
+        step count."""
         e = self.env
         size = mujoco.mj_stateSize(e.model, mujoco.mjtState.mjSTATE_INTEGRATION)
         state = np.empty(size)
         mujoco.mj_getState(e.model, e.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        return state, e._target_ee_pos.copy(), e._last_action_was_zero, e._was_carried
+        return state, e._target_ee_pos.copy(), e._last_action_was_zero, e._was_carried, self.steps, self.ended
 
     def restore(self, snap: tuple) -> None:
         e = self.env
-        state, target, zero, carried = snap
+        state, target, zero, carried, self.steps, self.ended = snap
         mujoco.mj_setState(e.model, e.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(e.model, e.data)
         e._target_ee_pos, e._last_action_was_zero, e._was_carried = target.copy(), zero, carried

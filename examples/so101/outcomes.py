@@ -9,7 +9,7 @@ from examples.so101.env import SimState
 
 TRAINING_TASK = "place the block on the goal"
 LOW, HIGH = 0.05, 0.10  # m the block rose: at most LOW is carried low, above HIGH is lifted high
-LIFTED_HIGH = 0.08  # a plan that lifts the block past this is on its way high (it rises 1 cm a step)
+LIFTED_HIGH = 0.08  # a plan that lifts the block past this is on its way high (the package's own lift is 0.06 m)
 # description -> (the episode's states -> success); the first is the task the demonstrations were recorded for
 DESCRIPTIONS = {
     TRAINING_TASK: lambda states: placed(states),
@@ -19,8 +19,10 @@ DESCRIPTIONS = {
         lambda states: placed(states) and max(s.rise for s in states) > HIGH,
 }
 # the steps that leave a description reachable: what a verifier should accept of one plan's narration
-ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lift", "lift_high", "carry_low", "place"})
-STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"lift", "lift_high"}, ON_THE_WAY - {"carry_low"}),
+ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lifting", "rising", "lift", "lift_high", "carry_low",
+                        "set_down", "place_low", "place"})
+STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"rising", "lift", "lift_high"},
+                                    ON_THE_WAY - {"lift", "carry_low", "place_low"}),
                      strict=True))
 NARRATIONS = {
     "approach": "The arm moves the open gripper over to the block.",
@@ -28,11 +30,16 @@ NARRATIONS = {
     "grasp": "The jaws close around the middle of the block.",
     "push": "The jaws come down off centre and push the block across the table.",
     "lowered": "The open jaws are lowered around the block.",
+    "stays_open": "The open jaws stay around the block and never close on it.",
     "blocked": "A jaw comes down on top of the block and the gripper cannot go lower.",
     "lift_high": "The robot lifts the block high above the table.",
+    "lifting": "The robot starts lifting the block off the table.",
+    "rising": "The robot lifts the block higher and higher.",
     "lift": "The robot lifts the block a little way off the table.",
     "carry_low": "The robot carries the block low, just above the table.",
+    "set_down": "The robot lowers the block onto the green goal, still holding it.",
     "drop": "The jaws open in the air and the block falls onto the table.",
+    "place_low": "The robot carries the block low over to the green goal and sets it down there.",
     "place": "The robot sets the block down on the green goal and lets go.",
 }
 
@@ -47,19 +54,30 @@ def segment_category(states: list[SimState]) -> str:
     first, last = states[0], states[-1]
     top = max(s.rise for s in states)
     moved = float(np.linalg.norm(last.block[:2] - first.block[:2]))
-    if placed(states):
-        return "place"
+    carried_low = 0.01 < first.rise and top <= LOW and states[1].rise > first.rise - 0.003  # not lowered from high
+    on_goal = last.jaw_open < 0.5 and last.rise < 0.005 and float(np.linalg.norm(last.block[:2] - last.goal[:2])) < 0.03
+    if placed(states) or (on_goal and first.rise > 0.01):
+        if carried_low:
+            return "place_low"
+        return "place" if placed(states) else "set_down"
     if first.rise > 0.01 and last.rise < 0.005:
         return "drop"
     if top > 0.01:
-        return "carry_low" if top <= LOW else "lift_high" if top > LIFTED_HIGH else "lift"
+        if top > LIFTED_HIGH:
+            return "lift_high"
+        rising = last.rise - states[-2].rise > 0.004  # at the end: how high it goes is the next plan's to set
+        if top <= LOW:
+            return "lifting" if rising else "carry_low"
+        return "rising" if rising else "lift"
     if moved > 0.015:
         return "push"
     above = last.grasp[2] - last.block[2]  # the grasp point ends GRASP_HEIGHT (0.015 m) above a held block
     if float(np.linalg.norm(last.grasp[:2] - last.block[:2])) < 0.02 and above < 0.04:
         if last.jaw_open < 0.5:
             return "grasp"
-        return "blocked" if above > 0.022 else "lowered"
+        if above > 0.022:
+            return "blocked"
+        return "stays_open" if first.grasp[2] - first.block[2] < 0.02 else "lowered"  # already there, and no close
     gap = [float(np.linalg.norm(s.grasp - s.block)) for s in (first, last)]
     return "approach" if gap[1] < gap[0] else "away"
 

@@ -97,8 +97,10 @@ def test_requirement_labels_follow_every_constraint():
 
 
 def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
-    """A block's steps: the approach and a grasp fit any task they do not break, carrying height counts
-    only where the task asks for it (a small lift is on its way up), and its target is a spot."""
+    """A block's steps: the approach and a grasp fit any task they do not break, open jaws that stay
+    open fit none, carrying height counts only where the task asks for it (a lift just started fits
+    either height, one still rising only high, and a block carried low to its spot fails "high"), and
+    its target is a spot."""
     import random
 
     from training.verifier_corpus import _phase, carry_outcomes, narrate, place_outcomes, reach_outcomes, sample_task
@@ -110,11 +112,15 @@ def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
     carry = {o.height or o.kind: o for o in carry_outcomes(block)}
     for task in (plain, low, high, not_edge):
         assert task.success(reach["approach", None]) and task.success(reach["grasped", "middle"])
-        assert not any(task.success(reach[k, None]) for k in ("away", "blocked", "pushed"))
+        assert not any(task.success(reach[k, None]) for k in ("away", "blocked", "pushed", "stays_open"))
         assert not task.success(carry["dropped_carry"])
-    assert [plain.success(carry[h]) for h in ("low", "some", "high")] == [True, True, True]
-    assert [low.success(carry[h]) for h in ("low", "some", "high")] == [True, False, False]
-    assert [high.success(carry[h]) for h in ("low", "some", "high")] == [False, True, True]
+    heights = ("low", "some", "high", "starting", "rising")
+    assert [plain.success(carry[h]) for h in heights] == [True, True, True, True, True]
+    assert [low.success(carry[h]) for h in heights] == [True, False, False, True, False]
+    assert [high.success(carry[h]) for h in heights] == [False, False, True, True, True]
+    place = {o.kind: o for o in place_outcomes(block)}
+    assert [(t.success(place["place_carried_low"]), t.success(place["set_down_held"])) for t in (plain, low, high)] \
+        == [(True, True), (True, True), (False, True)]
     assert not not_edge.success(reach["grasped", "edge"]) and not not_edge.success(reach["lowered", "edge"])
     rng = random.Random(0)
     tasks = [sample_task(rng, "train", block, None, True) for _ in range(100)]

@@ -39,19 +39,22 @@ def one_mode(env, mode):
 def test_each_mode_does_what_its_name_says_and_is_scored_and_labelled_so(env, mode, placed, low, high, seen):
     scored, segments = one_mode(env, mode)
     assert scored == {TRAINING_TASK: placed, LOW: low, HIGH: high}, segments
-    assert seen in segments and ("place" in segments) == placed
+    assert seen in segments and bool({"place", "place_low"} & set(segments)) == placed
     assert segments[0] == "approach"
 
 
 def test_a_sampled_plan_replays_exactly_when_executed(env):
-    """The candidates are computed on a copy of the state; executing one reproduces its rollout."""
+    """The candidates are computed on a copy of the state; executing one reproduces its rollout, and a
+    restored snapshot takes the episode's step count back too (a tried plan uses none of its steps)."""
     env.reset()
     policy = ModePolicy(env, seed=3)
     plans = policy.sample(4)
     snap = env.snapshot()
     policy.executed(plans[2])
     _, first = env.execute(plans[2], render=False)
+    assert env.steps == HORIZON
     env.restore(snap)
+    assert env.steps == 0 and not env.ended
     _, again = env.execute(plans[2], render=False)
     np.testing.assert_array_equal(first[-1].block, again[-1].block)
     np.testing.assert_array_equal(first[-1].grasp, again[-1].grasp)

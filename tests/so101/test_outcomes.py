@@ -1,0 +1,49 @@
+"""The SO-101 step labels tell apart what one plan cannot settle from what it already decided: a lift
+still under way from a settled carry, open jaws that stay open from jaws just lowered, a block carried
+low onto the goal from one lowered there from high. Built from simulator states, no simulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from examples.so101.env import SimState
+from examples.so101.outcomes import DESCRIPTIONS, STEP_FITS, segment_category
+
+TABLE, GOAL = 0.015, np.array([0.25, 0.05, 0.015])
+TRAINING, LOW, HIGH = DESCRIPTIONS
+
+
+def state(rise=0.0, above=0.015, aside=0.0, jaw=0.1, block_xy=(0.2, 0.0), placed=False):
+    block = np.array([*block_xy, TABLE + rise])
+    return SimState(grasp=block + [0.0, aside, above], block=block, goal=GOAL, rise=rise, jaw_open=jaw,
+                    succeeded=placed)
+
+
+def held(rises, xy=(0.2, 0.0)):
+    return [state(rise=r, block_xy=xy) for r in rises]
+
+
+@pytest.mark.parametrize("states,category", [
+    (held([0.0, 0.01, 0.02, 0.03]), "lifting"),  # still rising: the next plan sets the height
+    (held([0.0, 0.02, 0.035, 0.035]), "carry_low"),
+    (held([0.03, 0.04, 0.05, 0.06]), "rising"),
+    (held([0.03, 0.05, 0.06, 0.06]), "lift"),
+    (held([0.06, 0.08, 0.10, 0.12]), "lift_high"),
+    ([state(above=0.05, jaw=1.0), state(above=0.03, jaw=1.0), state(above=0.015, jaw=1.0)], "lowered"),
+    ([state(above=0.015, jaw=1.0)] * 3, "stays_open"),
+    (held([0.035, 0.035, 0.02], xy=GOAL[:2]) + [state(block_xy=GOAL[:2], jaw=1.0, placed=True)], "place_low"),
+    (held([0.04, 0.02, 0.005], xy=GOAL[:2]) + [state(block_xy=GOAL[:2], jaw=1.0, placed=True)], "place"),
+    (held([0.035, 0.035, 0.0], xy=GOAL[:2]), "place_low"),  # carried low and set down, jaws still closed
+    (held([0.05, 0.03, 0.0], xy=GOAL[:2]), "set_down"),  # lowered from higher up, jaws still closed
+    (held([0.04, 0.03]) + [state(jaw=1.0)], "drop"),
+])
+def test_a_plan_is_labelled_by_what_it_settles(states, category):
+    assert segment_category(states) == category
+
+
+def test_each_description_accepts_only_the_steps_that_keep_it_reachable():
+    assert {"lifting", "set_down"} <= STEP_FITS[LOW] & STEP_FITS[HIGH]
+    assert {"rising", "lift", "lift_high"}.isdisjoint(STEP_FITS[LOW])
+    assert {"lift", "carry_low", "place_low"}.isdisjoint(STEP_FITS[HIGH])
+    assert "stays_open" not in STEP_FITS[TRAINING] | STEP_FITS[LOW] | STEP_FITS[HIGH]
