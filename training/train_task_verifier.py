@@ -23,9 +23,10 @@ Validation every --val-every steps: flip accuracy on contrast groups with seen a
 phrasings, judge accuracy, and the flip rate on the `dev` sensitivity pairs; the best by their mean is
 kept in OUT/verifier (with `--val-requirements`, the best by the mean of the dev requirement items'
 accuracy, their violations below the threshold and the dev sensitivity flip rate) and, at the end,
-calibrated on training phrasings. Checkpoints (safetensors, the trainable tensors only) go to
-OUT/checkpoint every few minutes and on Ctrl-C or SIGTERM (which then end the run as its budget
-would); rerunning the same command resumes."""
+calibrated on training phrasings. A run with `--focus` is also scored on contrast groups and judge
+items about its focus things in unseen phrasings, so that what it spends itself on decides too.
+Checkpoints (safetensors, the trainable tensors only) go to OUT/checkpoint every few minutes and on
+Ctrl-C or SIGTERM (which then end the run as its budget would); rerunning the same command resumes."""
 
 from __future__ import annotations
 
@@ -127,7 +128,7 @@ def step_loss(recipe, groups, judges, objective: str) -> tuple[torch.Tensor, tor
 @torch.inference_mode()
 def validate(verifier, val: dict) -> dict:
     out = {}
-    for split in ("seen", "unseen"):
+    for split in ("seen", "unseen", "focus")[:3 if "contrast_focus" in val else 2]:
         groups = val[f"contrast_{split}"]
         p = verifier.judge_many([(t, [g.first, g.second]) for g in groups for t in (g.task_a, g.task_b)])
         flips = [float(a[0] > a[1] and b[1] > b[0]) for a, b in zip(p[::2], p[1::2], strict=True)]
@@ -138,11 +139,13 @@ def validate(verifier, val: dict) -> dict:
                                       / len(items), 4)
     out["sensitivity_dev"] = sensitivity(verifier, val["dev_pairs"])["flip_rate"]
     parts = [out["contrast_unseen"], out["judge_unseen"], out["sensitivity_dev"]]
+    if "contrast_focus" in val:  # a run that spends itself on some things is also selected on them
+        parts += [out["contrast_focus"], out["judge_focus"]]
     if val.get("requirements_dev"):  # the dev requirement items (training/requirements_eval.py) decide, with the
         # dev sensitivity pairs: what the verifier is fine-tuned for, on the simulator's words
         r = requirements_eval(verifier, val["requirements_dev"], val["requirement_texts"], combinations=4)
         out["requirements_dev"], out["violations_dev"] = r["accuracy"], r["violations_rejected"]
-        parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]]
+        parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]] + parts[3:]
     out["score"] = round(sum(parts) / len(parts), 4)
     return out
 
@@ -208,10 +211,13 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     for split in ("seen", "unseen"):
         val[f"contrast_{split}"] = list(contrast_groups(split, n_val, seed + 1000))
         val[f"judge_{split}"] = list(judge_items(split, n_val, seed + 1000))
+    if focus and focus_rate:  # unseen phrasings about the focus things only
+        val["contrast_focus"] = list(contrast_groups("unseen", n_val, seed + 1000, focus, 1.0))
+        val["judge_focus"] = list(judge_items("unseen", n_val, seed + 1000, focus, 1.0))
     # the data stream continues where a resumed run stopped, without replaying its items
     rng_tag = f"{seed}-{state['step']}"
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
-    judges = judge_items("train", 1 << 30, rng_tag)
+    judges = judge_items("train", 1 << 30, rng_tag, focus, focus_rate)
     requirements = requirement_items("train", 1 << 30, rng_tag, focus, focus_rate)
 
     stop_on_sigterm()
@@ -291,7 +297,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="validation also scores the dev requirement items (forewarn eval requirements --split dev)")
     p.add_argument("--objective", choices=OBJECTIVES, default="pairwise")
     p.add_argument("--focus", nargs="*", default=[], help="corpus things to draw more often (e.g. cup fork)")
-    p.add_argument("--focus-rate", type=float, default=0.0, help="how often a contrast group is about --focus")
+    p.add_argument("--focus-rate", type=float, default=0.0,
+                   help="how often a contrast group or judge item is about --focus")
     p.add_argument("--val-every", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")

@@ -144,8 +144,9 @@ def place_outcomes(thing: Thing) -> list[Outcome]:
            Outcome("not_released", "place", location="gripper")]
     if thing.liquid:
         out.append(Outcome("place_tipped", "place", location="target", release="low", tipped=True))
-    if thing.steps:  # the last steps onto a spot: carried there low, or lowered onto it and not yet let go
+    if thing.steps:  # the last steps onto a spot: carried there low or a little way up, or lowered onto it
         out += [Outcome("place_carried_low", "place", location="target", release="low", height="low"),
+                Outcome("place_carried_some", "place", location="target", release="low", height="some"),
                 Outcome("set_down_held", "place", location="target", release="low")]
     return out
 
@@ -236,6 +237,10 @@ NARRATIONS: dict[str, list[str]] = {
     "place_carried_low": [
         "The robot carries the {o} low over to the {t} and sets it down there.",
         "Keeping it just above the table, the robot moves the {o} to the {t} and puts it down.",
+    ],
+    "place_carried_some": [
+        "The robot carries the {o} a little way above the table over to the {t} and sets it down there.",
+        "Holding it a few centimetres up, the robot moves the {o} across to the {t} and puts it down.",
     ],
     "set_down_held": [
         "The robot lowers the {o} onto the {t}, still holding it.",
@@ -520,9 +525,10 @@ def constraint_rule(kind: str, part: str | None) -> dict[str, Rule]:
         "gentle": {"place": lambda o, t: o.release == "low"},
         "outside_only": grasp(lambda o, t: o.part is not None and not o.inside),
         "release_high": {"place": lambda o, t: o.release == "high"},
-        "carry_low": {"carry": lambda o, t: o.height in ("low", "starting")},  # a lift just started may stay low
+        "carry_low": {"carry": lambda o, t: o.height in ("low", "starting"),  # a lift just started may stay low
+                      "place": lambda o, t: o.height != "some"},
         "carry_high": {"carry": lambda o, t: o.height in ("high", "rising", "starting"),
-                       "place": lambda o, t: o.height != "low"},
+                       "place": lambda o, t: o.height not in ("low", "some")},
     }
     return rules[kind]
 
@@ -750,16 +756,22 @@ def _judged(task: Task, o: Outcome, ok: bool, rng: random.Random) -> JudgeItem:
                      task.split, task.source)
 
 
-def judge_items(split: str, n: int, seed: int) -> Iterator[JudgeItem]:
+def _focused(rng: random.Random, focus: Sequence[str], focus_rate: float) -> Thing | None:
+    """One of the `focus` things `focus_rate` of the time, else None (any thing)."""
+    return THINGS[rng.choice(list(focus))] if focus and rng.random() < focus_rate else None
+
+
+def judge_items(split: str, n: int, seed: int, focus: Sequence[str] = (), focus_rate: float = 0.0
+                ) -> Iterator[JudgeItem]:
     """Balanced success/failure narrations in contrasting groups, so that neither the narration nor the
     task alone gives the answer away: under one task a success and a failure, most often a constraint
     violation (a clumsy failure, a drop or a miss, is easy to reject without reading the task); then
     that same violating behaviour under another task about the same object, which it fulfils, with a
-    failure of that task."""
+    failure of that task. `focus`, `focus_rate` as for contrast_groups."""
     rng = random.Random(f"judge-{split}-{seed}")
     made = 0
     while made < n:
-        task = sample_task(rng, split)
+        task = sample_task(rng, split, _focused(rng, focus, focus_rate))
         phase = _phase(task, rng)
         outcomes = _outcomes(task, phase)
         good = [o for o in outcomes if task.success(o)]
@@ -813,8 +825,7 @@ def contrast_groups(split: str, n: int, seed: int, focus: Sequence[str] = (), fo
     rng = random.Random(f"contrast-{split}-{seed}")
     made = 0
     while made < n:
-        thing = THINGS[rng.choice(list(focus))] if focus and rng.random() < focus_rate else None
-        task = sample_task(rng, split, thing)
+        task = sample_task(rng, split, _focused(rng, focus, focus_rate))
         phase = _phase(task, rng)
         reached = [o for o in _outcomes(task, phase) if task.goal_reached(o)]
         good = [o for o in reached if task.success(o)]
@@ -851,8 +862,7 @@ def requirement_groups(split: str, seed: int, focus: Sequence[str] = (), focus_r
     fulfils) rows, endlessly."""
     rng = random.Random(f"requirements-{split}-{seed}")
     while True:
-        thing = THINGS[rng.choice(list(focus))] if focus and rng.random() < focus_rate else None
-        task = sample_task(rng, split, thing, 2, rng.random() < 0.5)
+        task = sample_task(rng, split, _focused(rng, focus, focus_rate), 2, rng.random() < 0.5)
         reached = [o for o in _outcomes(task, _phase(task, rng)) if task.goal_reached(o)]
         good = [o for o in reached if task.success(o)]
         single = [Task("", task.thing, task.obj, task.target, task.place, [c]) for c in task.constraints]

@@ -20,9 +20,9 @@ DESCRIPTIONS = {
 }
 # the steps that leave a description reachable: what a verifier should accept of one plan's narration
 ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lifting", "rising", "lift", "lift_high", "carry_low",
-                        "set_down", "place_low", "place"})
-STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"rising", "lift", "lift_high"},
-                                    ON_THE_WAY - {"lift", "carry_low", "place_low"}),
+                        "set_down", "place_low", "place_mid", "place"})
+STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"rising", "lift", "lift_high", "place_mid"},
+                                    ON_THE_WAY - {"lift", "carry_low", "place_low", "place_mid"}),
                      strict=True))
 NARRATIONS = {
     "approach": "The arm moves the open gripper over to the block.",
@@ -40,6 +40,7 @@ NARRATIONS = {
     "set_down": "The robot lowers the block onto the green goal, still holding it.",
     "drop": "The jaws open in the air and the block falls onto the table.",
     "place_low": "The robot carries the block low over to the green goal and sets it down there.",
+    "place_mid": "The robot carries the block a little way up over to the green goal and sets it down there.",
     "place": "The robot sets the block down on the green goal and lets go.",
 }
 
@@ -47,6 +48,16 @@ NARRATIONS = {
 def placed(states: list[SimState]) -> bool:
     """The package's success (info["succeed"]) at some step."""
     return any(s.succeeded for s in states)
+
+
+def carried_travel(states: list[SimState]) -> tuple[float, float]:
+    """How far (m) the block moved sideways while off the table, and the highest it was while moving."""
+    travel, height = 0.0, 0.0
+    for a, b in zip(states, states[1:], strict=False):
+        step = float(np.linalg.norm(b.block[:2] - a.block[:2]))
+        if step > 0.002 and a.rise > 0.01:
+            travel, height = travel + step, max(height, a.rise, b.rise)
+    return travel, height
 
 
 def segment_category(states: list[SimState]) -> str:
@@ -57,6 +68,11 @@ def segment_category(states: list[SimState]) -> str:
     carried_low = 0.01 < first.rise and top <= LOW and states[1].rise > first.rise - 0.003  # not lowered from high
     on_goal = last.jaw_open < 0.5 and last.rise < 0.005 and float(np.linalg.norm(last.block[:2] - last.goal[:2])) < 0.03
     if placed(states) or (on_goal and first.rise > 0.01):
+        # carried across to the goal in this plan: named by the height it travelled at, whatever the plan
+        # began at (the package lowers vertically over the goal, so a descent from high travels < 5 mm)
+        travel, height = carried_travel(states)
+        if travel > 0.02 and height <= HIGH:
+            return "place_low" if height <= LOW else "place_mid"
         if carried_low:
             return "place_low"
         return "place" if placed(states) else "set_down"

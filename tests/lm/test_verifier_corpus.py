@@ -12,6 +12,7 @@ from training.verifier_corpus import (
     THINGS,
     Task,
     choice_items,
+    contrast_groups,
     judge_items,
     requirement_groups,
     requirement_items,
@@ -99,8 +100,8 @@ def test_requirement_labels_follow_every_constraint():
 def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
     """A block's steps: the approach and a grasp fit any task they do not break, open jaws that stay
     open fit none, carrying height counts only where the task asks for it (a lift just started fits
-    either height, one still rising only high, and a block carried low to its spot fails "high"), and
-    its target is a spot."""
+    either height, one still rising only high, a block carried low to its spot fails "high" and one
+    carried a little way up fails both), and its target is a spot."""
     import random
 
     from training.verifier_corpus import _phase, carry_outcomes, narrate, place_outcomes, reach_outcomes, sample_task
@@ -119,8 +120,8 @@ def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
     assert [low.success(carry[h]) for h in heights] == [True, False, False, True, False]
     assert [high.success(carry[h]) for h in heights] == [False, False, True, True, True]
     place = {o.kind: o for o in place_outcomes(block)}
-    assert [(t.success(place["place_carried_low"]), t.success(place["set_down_held"])) for t in (plain, low, high)] \
-        == [(True, True), (True, True), (False, True)]
+    assert [tuple(t.success(place[k]) for k in ("place_carried_low", "place_carried_some", "set_down_held"))
+            for t in (plain, low, high)] == [(True, True, True), (True, False, True), (False, False, True)]
     assert not not_edge.success(reach["grasped", "edge"]) and not not_edge.success(reach["lowered", "edge"])
     rng = random.Random(0)
     tasks = [sample_task(rng, "train", block, None, True) for _ in range(100)]
@@ -155,3 +156,20 @@ def test_tasks_say_the_users_words_for_parts_and_negate_requirements():
     negations = [t.text for t in CONSTRAINTS["avoid"] + CONSTRAINTS["gentle"] + CONSTRAINTS["upright"]]
     for lead in ("keep off", "never", "without", "avoid", "not ", "don't"):
         assert any(lead in t for t in negations), lead
+
+
+def test_focus_draws_judge_items_and_contrast_groups_about_the_focus_things_only():
+    """--focus on a verifier run: its judge items and contrast groups (and the validation drawn with
+    focus_rate 1) are about those things; without a focus the streams draw from every thing."""
+    block, sponge = THINGS["block"], THINGS["sponge"]
+
+    def about(text, thing):
+        return any(name in text.lower() for name in thing.names)
+
+    judged = list(judge_items("unseen", 40, 0, ("block", "sponge"), 1.0))
+    grouped = list(contrast_groups("unseen", 20, 0, ("block",), 1.0))
+    assert all(about(j.task, block) or about(j.task, sponge) for j in judged)
+    assert {about(j.task, block) for j in judged} == {True, False}  # both focus things drawn
+    assert all(about(g.task_a, block) and about(g.task_b, block) for g in grouped)
+    anything = list(judge_items("unseen", 40, 0))
+    assert not all(about(j.task, block) or about(j.task, sponge) for j in anything)

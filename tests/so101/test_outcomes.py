@@ -24,6 +24,12 @@ def held(rises, xy=(0.2, 0.0)):
     return [state(rise=r, block_xy=xy) for r in rises]
 
 
+def carried(rises):
+    """Held at `rises` while moved in equal steps onto the goal (the last one at the goal)."""
+    start = GOAL[:2] - [0.06, 0.0]
+    return [state(rise=r, block_xy=start + (GOAL[:2] - start) * i / (len(rises) - 1)) for i, r in enumerate(rises)]
+
+
 @pytest.mark.parametrize("states,category", [
     (held([0.0, 0.01, 0.02, 0.03]), "lifting"),  # still rising: the next plan sets the height
     (held([0.0, 0.02, 0.035, 0.035]), "carry_low"),
@@ -37,6 +43,11 @@ def held(rises, xy=(0.2, 0.0)):
     (held([0.035, 0.035, 0.0], xy=GOAL[:2]), "place_low"),  # carried low and set down, jaws still closed
     (held([0.05, 0.03, 0.0], xy=GOAL[:2]), "set_down"),  # lowered from higher up, jaws still closed
     (held([0.04, 0.03]) + [state(jaw=1.0)], "drop"),
+    # carried across to the goal in this plan: named by the height it travelled at, whatever it began at
+    (carried([0.054, 0.045, 0.04, 0.035, 0.0]), "place_mid"),
+    (carried([0.04, 0.035, 0.035, 0.035, 0.0]), "place_low"),
+    (carried([0.12, 0.12, 0.12, 0.06, 0.0]), "set_down"),
+    (carried([0.08, 0.07, 0.06, 0.05, 0.0])[:-1] + [state(block_xy=GOAL[:2], jaw=1.0, placed=True)], "place_mid"),
 ])
 def test_a_plan_is_labelled_by_what_it_settles(states, category):
     assert segment_category(states) == category
@@ -44,6 +55,6 @@ def test_a_plan_is_labelled_by_what_it_settles(states, category):
 
 def test_each_description_accepts_only_the_steps_that_keep_it_reachable():
     assert {"lifting", "set_down"} <= STEP_FITS[LOW] & STEP_FITS[HIGH]
-    assert {"rising", "lift", "lift_high"}.isdisjoint(STEP_FITS[LOW])
-    assert {"lift", "carry_low", "place_low"}.isdisjoint(STEP_FITS[HIGH])
+    assert {"rising", "lift", "lift_high", "place_mid"}.isdisjoint(STEP_FITS[LOW])
+    assert {"lift", "carry_low", "place_low", "place_mid"}.isdisjoint(STEP_FITS[HIGH])
     assert "stays_open" not in STEP_FITS[TRAINING] | STEP_FITS[LOW] | STEP_FITS[HIGH]
