@@ -27,7 +27,8 @@ def _build_arguments(b: argparse.ArgumentParser) -> None:
 
     b.add_argument("--data", type=Path, required=True, help="a robomimic-style HDF5 file or a LeRobot dataset folder")
     b.add_argument("--out", type=Path, required=True, help="the bundle directory to write")
-    b.add_argument("--work", type=Path, help="intermediate files, checkpoints, report (default: runs/<out name>)")
+    b.add_argument("--work", type=Path, help="intermediate files, checkpoints, report (default: runs/<out name>, "
+                   "or runs/<out name>.work when that is --out itself)")
     lab = b.add_mutually_exclusive_group()
     lab.add_argument("--labels", type=Path, help="narration segments: a .csv or .jsonl of episode,start,end,narration")
     lab.add_argument("--labels-from", metavar="MODULE:FUNCTION",
@@ -83,6 +84,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--out", type=Path, help="where to write the new bundle (default: replace --bundle)")
 
 
+def work_dir(out: Path, work: Path | None) -> Path:
+    """--work, or runs/<out name>; never the bundle's own directory (or one inside it), which writing the
+    bundle replaces: a default that would be gets the suffix .work."""
+    def inside(a: Path, b: Path) -> bool:
+        return a.resolve().is_relative_to(b.resolve())
+
+    if work is not None:
+        if inside(work, out):
+            raise ValueError(f"--work {work}: inside --out {out}, which writing the bundle replaces; give another")
+        return work
+    work = Path("runs") / out.name
+    return work.with_name(f"{out.name}.work") if inside(work, out) else work
+
+
 def run_build(args: argparse.Namespace) -> int:
     from training.bundle_build import BuildOptions, build, summary
 
@@ -91,8 +106,8 @@ def run_build(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     options = {k: v for k, v in vars(args).items() if k not in ("action", "threads")}
-    options["work"] = args.work or Path("runs") / args.out.name
     try:
+        options["work"] = work_dir(args.out, args.work)
         report = build(BuildOptions(**options))
     except (ValueError, FileNotFoundError) as e:  # DataFileError, BundleError, a checkpoint of other settings
         print(f"error: {e}", file=sys.stderr)

@@ -101,6 +101,22 @@ def test_an_unlabelled_dataset_or_a_bad_label_stops_before_training(dataset, tin
     assert not (tmp_path / "w" / "world_model").exists()
 
 
+def test_the_work_directory_is_never_the_bundle_it_writes(dataset, tiny_bundle, tmp_path, monkeypatch, capsys):
+    """Writing the bundle replaces --out: a default work directory (runs/<out name>) that would be --out
+    moves aside, and a --work inside --out stops before anything is done."""
+    from pathlib import Path
+
+    from training.bundle_cli import work_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert work_dir(Path("bundles/arm"), None) == Path("runs/arm")
+    assert work_dir(Path("runs/arm"), None) == Path("runs/arm.work")
+    assert work_dir(Path("runs/arm"), Path("scratch")) == Path("scratch")
+    root, labels = dataset
+    assert forewarn(build_args(root, labels, tmp_path / "b", tmp_path / "b" / "w", tiny_bundle)) == 2
+    assert "--work" in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
 def test_a_narrated_hdf5_builds_without_labels_and_is_scored_by_outcome_category(tiny_bundle, tmp_path):
     """The simulator's datasets carry their narrations: the same command builds their bundles."""
     from tests.lm.test_train_narrator import write_dataset
