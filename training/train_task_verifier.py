@@ -128,7 +128,8 @@ def step_loss(recipe, groups, judges, objective: str) -> tuple[torch.Tensor, tor
 @torch.inference_mode()
 def validate(verifier, val: dict) -> dict:
     out = {}
-    for split in ("seen", "unseen", "focus")[:3 if "contrast_focus" in val else 2]:
+    focused = "contrast_focus" in val  # a run that spends itself on some things is also selected on them
+    for split in ("seen", "unseen", "focus") if focused else ("seen", "unseen"):
         groups = val[f"contrast_{split}"]
         p = verifier.judge_many([(t, [g.first, g.second]) for g in groups for t in (g.task_a, g.task_b)])
         flips = [float(a[0] > a[1] and b[1] > b[0]) for a, b in zip(p[::2], p[1::2], strict=True)]
@@ -139,13 +140,13 @@ def validate(verifier, val: dict) -> dict:
                                       / len(items), 4)
     out["sensitivity_dev"] = sensitivity(verifier, val["dev_pairs"])["flip_rate"]
     parts = [out["contrast_unseen"], out["judge_unseen"], out["sensitivity_dev"]]
-    if "contrast_focus" in val:  # a run that spends itself on some things is also selected on them
-        parts += [out["contrast_focus"], out["judge_focus"]]
     if val.get("requirements_dev"):  # the dev requirement items (training/requirements_eval.py) decide, with the
         # dev sensitivity pairs: what the verifier is fine-tuned for, on the simulator's words
         r = requirements_eval(verifier, val["requirements_dev"], val["requirement_texts"], combinations=4)
         out["requirements_dev"], out["violations_dev"] = r["accuracy"], r["violations_rejected"]
-        parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]] + parts[3:]
+        parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]]
+    if focused:
+        parts += [out["contrast_focus"], out["judge_focus"]]
     out["score"] = round(sum(parts) / len(parts), 4)
     return out
 

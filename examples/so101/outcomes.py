@@ -3,6 +3,8 @@ recorder writes) and whether an episode met a task description (what the closed 
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from examples.so101.env import SimState
@@ -53,7 +55,7 @@ def placed(states: list[SimState]) -> bool:
 def carried_travel(states: list[SimState]) -> tuple[float, float]:
     """How far (m) the block moved sideways while off the table, and the highest it was while moving."""
     travel, height = 0.0, 0.0
-    for a, b in zip(states, states[1:], strict=False):
+    for a, b in itertools.pairwise(states):
         step = float(np.linalg.norm(b.block[:2] - a.block[:2]))
         if step > 0.002 and a.rise > 0.01:
             travel, height = travel + step, max(height, a.rise, b.rise)
