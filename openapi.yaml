@@ -299,6 +299,43 @@ paths:
       - {}
 components:
   schemas:
+    Episode:
+      additionalProperties: false
+      description: The episode so far, as the last answer returned it (service/episode.py).
+      properties:
+        steps:
+          description: 'the steps executed so far under this task, oldest first: each one the chosen plan
+            of an earlier answer'
+          items:
+            $ref: '#/components/schemas/EpisodeStep'
+          title: Steps
+          type: array
+          maxItems: 64
+        signature:
+          anyOf:
+          - pattern: ^[0-9a-f]{64}$
+            type: string
+          - type: 'null'
+          default: null
+          description: the service's signature of the steps under this task and bundle; required once
+            there are steps (a new episode's is not read)
+          title: Signature
+      title: Episode
+      type: object
+    EpisodeStep:
+      additionalProperties: false
+      properties:
+        narration:
+          description: what the executed step does, as the answer that chose it narrated it
+          minLength: 1
+          title: Narration
+          type: string
+          maxLength: 2000
+          pattern: '[^\u0009\u000a\u000b\u000c\u000d\u001c\u001d\u001e\u001f\u0020\u0085\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]'
+      required:
+      - narration
+      title: EpisodeStep
+      type: object
     Observation:
       additionalProperties: false
       properties:
@@ -432,6 +469,13 @@ components:
           default: null
           description: number of modes (default in /info)
           title: K
+        episode:
+          anyOf:
+          - $ref: '#/components/schemas/Episode'
+          - type: 'null'
+          default: null
+          description: 'the episode so far: send {} to start one, then the episode of each answer with
+            the next request (after executing its chosen plan); leave it out for a decision on its own'
         return:
           $ref: '#/components/schemas/ReturnFlags'
       required:
@@ -744,6 +788,13 @@ components:
         threshold:
           title: Threshold
           type: number
+        episode:
+          anyOf:
+          - $ref: '#/components/schemas/Episode'
+          - type: 'null'
+          default: null
+          description: 'with an episode in the request: it with the chosen step appended (unchanged when
+            abstaining), for the next request'
         timings_ms:
           $ref: '#/components/schemas/Timings'
         batch:

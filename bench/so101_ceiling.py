@@ -2,7 +2,11 @@
 simulator's state and narrated with the truth (examples/so101/outcomes.py), so no world model and no
 narrator stand between a plan and its narration. Choosers:
 
+  random    a random candidate: the base policy with N samples (random of N)
   fits      a random candidate whose step leaves the description reachable (STEP_FITS), else a random one
+  furthest  of those, the one furthest along (PROGRESS; ties drawn at random)
+  context   the furthest along of the candidates that leave it reachable after the episode's executed steps
+            (fits_in_context), the chooser of a verifier that reads the episode
   verifier  the candidate whose true narration a cross-encoder judges best, as the service chooses
             (the policy's first sample when none reaches the threshold, as SteeredPolicy falls back)
 
@@ -23,8 +27,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from examples.so101.env import So101
-from examples.so101.outcomes import DESCRIPTIONS, NARRATIONS, STEP_FITS, segment_category
+from examples.so101.env import MAX_STEPS, So101
+from examples.so101.outcomes import DESCRIPTIONS, NARRATIONS, PROGRESS, STEP_FITS, fits_in_context, segment_category
 from examples.so101.policy import ModePolicy
 from examples.so101.run import episode
 
@@ -41,42 +45,72 @@ def true_steps(env: So101, plans: np.ndarray) -> list[str]:
     return steps
 
 
+CHOOSERS = ("random", "fits", "furthest", "context")
+
+
+def pick(chooser: str, description: str, history: list[str], steps: list[str], rng: np.random.Generator) -> int:
+    """Which candidate a truth-reading chooser executes, given the executed steps and each candidate's step."""
+    if chooser == "random":
+        return int(rng.integers(len(steps)))
+    if chooser == "context":
+        fitting = [i for i, s in enumerate(steps) if fits_in_context(description, history, s)]
+    else:
+        fitting = [i for i, s in enumerate(steps) if s in STEP_FITS[description]]
+    if not fitting:
+        return int(rng.integers(len(steps)))
+    if chooser != "fits":
+        best = max(PROGRESS[steps[i]] for i in fitting)
+        fitting = [i for i in fitting if PROGRESS[steps[i]] == best]
+    return int(rng.choice(fitting))
+
+
 def closed_loop(description: str, chooser: str, p_success: dict[str, float] | None, trials: int, samples: int,
-                seed: int, threshold: float = 0.5) -> dict:
-    env = So101(seed=seed)
+                seed: int, threshold: float = 0.5, max_steps: int = MAX_STEPS) -> dict:
+    env = So101(seed=seed, max_steps=max_steps)
     policy = ModePolicy(env, seed=seed)
     rng = np.random.default_rng(seed)
-    picked, results = Counter(), []
+    picked, results, episodes = Counter(), [], []
+    history: list[str] = []
+    offered: list[dict[str, int]] = []  # each decision's candidate steps: what a trace needs
 
     def choose(_observation) -> np.ndarray:
         plans = policy.sample(samples)
         steps = true_steps(env, plans)
-        if chooser == "fits":
-            fitting = [i for i, s in enumerate(steps) if s in STEP_FITS[description]]
-            i = int(rng.choice(fitting)) if fitting else int(rng.integers(len(plans)))
-        else:
+        if chooser == "verifier":
             p = [p_success[s] for s in steps]
             i = int(np.argmax(p)) if max(p) >= threshold else 0
+        else:
+            i = pick(chooser, description, history, steps, rng)
         picked[f"{policy.candidates[i][0]}->{steps[i]}"] += 1
+        history.append(steps[i])
+        offered.append(dict(Counter(steps)))
         return plans[i]
 
     try:
         for _ in tqdm(range(trials), desc=f"{chooser}: {description[:40]}", leave=False):
+            history.clear()
+            offered.clear()
             states, _ = episode(env, policy, choose, see=False)
             results.append(bool(DESCRIPTIONS[description](states)))
+            episodes.append({"success": results[-1], "steps": list(history), "offered": list(offered)})
     finally:
         env.close()
     return {"success_rate": sum(results) / trials, "successes": sum(results), "trials": trials,
-            "picked": dict(picked.most_common())}
+            "decisions_per_episode": round(float(np.mean([len(e["steps"]) for e in episodes])), 2),
+            "picked": dict(picked.most_common()), "episodes": episodes}
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cross-encoder", type=Path, help="a cross-encoder directory; without it only `fits` runs")
+    p.add_argument("--cross-encoder", type=Path,
+                   help="a cross-encoder directory; without it only the truth-reading choosers run")
     p.add_argument("--name", required=True, help="results file: bench/results/so101_ceiling_<name>.json")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--seed", type=int, default=1000, help="the closed loop's seeds, as examples.so101.run")
+    p.add_argument("--choosers", nargs="+", default=list(CHOOSERS), choices=CHOOSERS)
+    p.add_argument("--descriptions", nargs="+", default=list(DESCRIPTIONS), choices=list(DESCRIPTIONS))
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step budget")
     args = p.parse_args()
     torch.set_num_threads(1)
     judged = None
@@ -88,11 +122,13 @@ def main() -> None:
         judged = {d: dict(zip(steps, verifier.judge_many([(d, [NARRATIONS[s] for s in steps])])[0].tolist(),
                               strict=True)) for d in DESCRIPTIONS}
     result = {"source": str(args.cross_encoder), "trials": args.trials, "samples": args.samples, "seed": args.seed,
-              "descriptions": {}}
-    for d in DESCRIPTIONS:
-        row = {"fits": closed_loop(d, "fits", None, args.trials, args.samples, args.seed)}
+              "max_steps": args.max_steps, "descriptions": {}}
+    for d in args.descriptions:
+        row = {c: closed_loop(d, c, None, args.trials, args.samples, args.seed, max_steps=args.max_steps)
+               for c in args.choosers}
         if judged:
-            row["verifier"] = closed_loop(d, "verifier", judged[d], args.trials, args.samples, args.seed)
+            row["verifier"] = closed_loop(d, "verifier", judged[d], args.trials, args.samples, args.seed,
+                                          max_steps=args.max_steps)
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)
     (RESULTS / f"so101_ceiling_{args.name}.json").write_text(json.dumps(result, indent=2))

@@ -258,5 +258,5 @@ class Engine:
                                     "size": len(c.members), "violated": c.violated} for c in res.candidates],
                     "requirements": res.candidates[0].requirements if res.candidates else [],
                     "timings_ms": timings})
-            self._finish(job, responses.document(job.request_id, res, getattr(job.request, "return_", None), timings,
-                                                 len(jobs), candidates, self.spec.bundle_id))
+            self._finish(job, responses.document(job.request_id, res, job.request, timings, len(jobs), candidates,
+                                                 self.spec.bundle_id, self.settings))

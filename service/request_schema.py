@@ -103,6 +103,8 @@ def narrow(schemas: dict, settings: Settings, shapes: Shapes | None) -> None:
         if "task" in props:
             props["task"].update(maxLength=settings.max_task_chars, pattern=NOT_BLANK)
     _nullable(schemas["SteerRequest"]["properties"]["k"])["maximum"] = settings.max_k
+    schemas["Episode"]["properties"]["steps"]["maxItems"] = settings.max_episode_steps
+    schemas["EpisodeStep"]["properties"]["narration"].update(maxLength=settings.max_task_chars, pattern=NOT_BLANK)
     verify = schemas["VerifyRequest"]
     narrations = _nullable(verify["properties"]["narrations"])
     narrations["maxItems"] = settings.max_narrations

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from models.steering import Candidate, Decision, Narrated, Verified
 
+from . import episode
 from .schemas import ReturnFlags
+from .settings import Settings
 
 
 def _candidate(c: Candidate, flags: ReturnFlags) -> dict:
@@ -32,7 +34,11 @@ def body(result: Decision | Narrated | Verified, flags: ReturnFlags | None) -> d
             "threshold": result.threshold}
 
 
-def document(request_id: str, result: Decision | Narrated | Verified, flags: ReturnFlags | None,
-             timings_ms: dict[str, float], batch_size: int, batch_candidates: int, bundle_id: str) -> dict:
-    return {"request_id": request_id, **body(result, flags), "timings_ms": timings_ms,
-            "batch": {"size": batch_size, "candidates": batch_candidates}, "bundle": bundle_id}
+def document(request_id: str, result: Decision | Narrated | Verified, request, timings_ms: dict[str, float],
+             batch_size: int, batch_candidates: int, bundle_id: str, settings: Settings) -> dict:
+    doc = {"request_id": request_id, **body(result, getattr(request, "return_", None))}
+    if getattr(request, "episode", None) is not None:
+        step = None if result.abstain else {"narration": result.candidates[result.chosen].narration}
+        doc["episode"] = episode.advance(request.episode, step, request.task, bundle_id, settings)
+    return {**doc, "timings_ms": timings_ms, "batch": {"size": batch_size, "candidates": batch_candidates},
+            "bundle": bundle_id}

@@ -146,11 +146,31 @@ def _integral(v: Any) -> Any:
     return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
+class EpisodeStep(_Strict):
+    narration: Annotated[StrictStr, AfterValidator(_utf8)] = Field(
+        min_length=1, description="what the executed step does, as the answer that chose it narrated it")
+
+
+class Episode(_Strict):
+    """The episode so far, as the last answer returned it (service/episode.py)."""
+
+    steps: list[EpisodeStep] = Field(default_factory=list, description="the steps executed so far under this "
+                                     "task, oldest first: each one the chosen plan of an earlier answer")
+    signature: str | None = Field(None, pattern=r"^[0-9a-f]{64}$",
+                                  description="the service's signature of the steps under this task and bundle; "
+                                              "required once there are steps (a new episode's is not read)")
+
+
+EPISODE_DOC = ("the episode so far: send {} to start one, then the episode of each answer with the next "
+               "request (after executing its chosen plan); leave it out for a decision on its own")
+
+
 class SteerRequest(_Task):
     observation: Observation
     plans: Plans
     k: Annotated[StrictInt, Field(ge=1), BeforeValidator(_integral)] | None = Field(
         None, description="number of modes (default in /info)")
+    episode: Episode | None = Field(None, description=EPISODE_DOC)
     return_: ReturnFlags = Field(default_factory=ReturnFlags, alias="return")
 
 
@@ -232,6 +252,8 @@ class SteerResponse(BaseModel):
     candidates: list[Candidate]
     abstain: bool = Field(description="no candidate is judged acceptable: the robot should not execute")
     threshold: float
+    episode: Episode | None = Field(None, description="with an episode in the request: it with the chosen "
+                                    "step appended (unchanged when abstaining), for the next request")
     timings_ms: Timings
     batch: BatchInfo
     bundle: str

@@ -6,12 +6,13 @@ from __future__ import annotations
 import math
 import os
 import re
+import secrets
 import socket
 import uuid
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, PrivateAttr, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from models.options import DEFAULT_K, DEFAULT_OPTIONS, SteerOptions
@@ -74,6 +75,14 @@ class Settings(ModelSettings):
                                  "(422): far outside any robot's units, they overflow the models in float32")
     max_deadline_ms: float = Field(60_000, gt=0)
     default_deadline_ms: float = Field(30_000, gt=0)
+    max_episode_steps: int = Field(64, ge=1, description="most executed steps a steer request's episode carries "
+                                   "(422 beyond; an answer keeps the most recent ones)")
+
+    # episodes (service/episode.py)
+    episode_key: SecretStr | None = Field(None, description="signs the episodes /steer returns: give every replica "
+                                          "the same key so that any of them continues an episode (default: a "
+                                          "random key of this process, so only it continues its episodes)")
+    _random_episode_key: bytes = PrivateAttr(default_factory=lambda: secrets.token_bytes(32))
 
     # engine
     default_k: int = Field(DEFAULT_K, ge=1, le=MAX_OPTIONS)
@@ -141,6 +150,9 @@ class Settings(ModelSettings):
             raise ValueError("server_id must be one chunk of letters, digits, '_', '-', '.' and not 'any'")
         return v
 
+    def episode_signing_key(self) -> bytes:
+        return self.episode_key.get_secret_value().encode() if self.episode_key else self._random_episode_key
+
     def cpu_threads(self) -> int:
         return self.torch_threads or max(1, usable_cores() // self.replicas_per_host)
 
@@ -160,4 +172,5 @@ class Settings(ModelSettings):
             "max_abs_value": self.max_abs_value,
             "max_deadline_ms": self.max_deadline_ms,
             "default_deadline_ms": self.default_deadline_ms,
+            "max_episode_steps": self.max_episode_steps,
         }

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from forewarn_client import codec
 
+from .episode import episode_errors
 from .errors import error_item, field_problem
 from .request_schema import is_blank
 from .schemas import NarrateRequest, SteerRequest, VerifyRequest, validate_request
@@ -73,6 +74,9 @@ def check_request(req: SteerRequest | NarrateRequest | VerifyRequest, spec: Mode
                                           f"index {[int(i) for i in beyond[0]]}"))
     if req.deadline_ms is not None and req.deadline_ms > settings.max_deadline_ms:
         errors.append(error_item(["body", "deadline_ms"], f"must be <= {settings.max_deadline_ms:g}"))
+    episode = getattr(req, "episode", None)
+    if episode is not None:
+        errors += episode_errors(episode, req.task, spec.bundle_id, settings)
     if narrations is not None:
         errors += [error_item(["body", "narrations", i], "must not be blank")
                    for i, n in enumerate(narrations) if is_blank(n)]

@@ -45,6 +45,7 @@ def run(server: str, spec_name: str, trials: int = 5, samples: int = 100, k: int
         for trial in range(trials):
             scene, now["rng"], _ = episode_seeds(seed, trial, "eval")
             env.reset(scene)
+            steered.reset()  # a new robot episode: a new steering episode
             for phase in env.task.phases:
                 now["phase"] = phase
                 plan = steered(env.observe())  # the two lines a robot's loop needs: steer, then execute

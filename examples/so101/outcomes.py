@@ -23,9 +23,16 @@ DESCRIPTIONS = {
 # the steps that leave a description reachable: what a verifier should accept of one plan's narration
 ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lifting", "rising", "lift", "lift_high", "carry_low",
                         "set_down", "place_low", "place_mid", "place"})
-STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - {"rising", "lift", "lift_high", "place_mid"},
+# the steps after which "keep the block low" cannot be met any more: the block has been above LOW
+ROSE_ABOVE_LOW = frozenset({"rising", "lift", "lift_high", "place_mid"})
+STEP_FITS = dict(zip(DESCRIPTIONS, (ON_THE_WAY, ON_THE_WAY - ROSE_ABOVE_LOW,
                                     ON_THE_WAY - {"lift", "carry_low", "place_low", "place_mid"}),
                      strict=True))
+# how far each step brings the block towards resting on the goal (0: nowhere, or undone); a step whose
+# rank is not above the episode's so far stalls, one below it regresses
+PROGRESS = {"away": 0, "push": 0, "blocked": 0, "drop": 0, "approach": 1, "lowered": 2, "stays_open": 2,
+            "grasp": 3, "lifting": 4, "lift": 4, "rising": 5, "carry_low": 5, "lift_high": 5, "set_down": 6,
+            "place_low": 7, "place_mid": 7, "place": 7}
 NARRATIONS = {
     "approach": "The arm moves the open gripper over to the block.",
     "away": "The empty gripper moves away from the block.",
@@ -81,7 +88,7 @@ def segment_category(states: list[SimState]) -> str:
     if first.rise > 0.01 and last.rise < 0.005:
         return "drop"
     if top > 0.01:
-        if top > LIFTED_HIGH:
+        if last.rise > LIFTED_HIGH:  # still up there: a plan that starts high and comes down is no lift high
             return "lift_high"
         rising = last.rise - states[-2].rise > 0.004  # at the end: how high it goes is the next plan's to set
         if top <= LOW:
@@ -104,3 +111,17 @@ def segment_label(states: list[SimState]) -> tuple[str, str]:
     """(category, narration)."""
     category = segment_category(states)
     return category, NARRATIONS[category]
+
+
+def fits_in_context(description: str, history: list[str], step: str) -> bool:
+    """Whether the description is still reachable after the executed steps `history` and then `step`: what
+    STEP_FITS says of one step alone, except that once the block has been high, "lift high" needs nothing
+    more of the carry, and once it rose above LOW, "keep low" is out of reach."""
+    if step not in ON_THE_WAY:
+        return False
+    low, high = list(DESCRIPTIONS)[1:]
+    if description == low:
+        return not ROSE_ABOVE_LOW & {*history, step}
+    if description == high and "lift_high" in history:
+        return True
+    return step in STEP_FITS[description]

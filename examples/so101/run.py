@@ -52,6 +52,8 @@ def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, 
     results, modes, t0 = [], [], time.time()
     try:
         for trial in range(trials):
+            if steered:
+                steered.reset()
             states, chosen = episode(env, policy, steered or (lambda observation: policy.sample(1)[0]),
                                      see=bool(steered))
             results.append(bool(succeeded(states)))

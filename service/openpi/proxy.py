@@ -83,13 +83,14 @@ class OpenpiProxy:
             await self._refuse(ws, f"forewarn openpi-proxy: {e}")
             return
         await ws.send(codec.encode_msgpack({**metadata, "forewarn": self.metadata()}))
+        episode = Episode()  # one per robot connection: a new connection is a new episode
         while True:
             try:
                 frame = await ws.recv()
             except websockets.ConnectionClosed:
                 return
             try:
-                answer = await self.infer(frame)
+                answer = await self.infer(frame, episode)
             except UpstreamError as e:  # as the upstream sent it
                 await self._refuse(ws, e.text)
                 return
@@ -120,8 +121,11 @@ class OpenpiProxy:
                 "action_dim": e.action_dim, "cameras": list(e.cameras)}
 
     # ------------------------------------------------------------ one observation
-    async def infer(self, frame: bytes | str) -> bytes:
+    async def infer(self, frame: bytes | str, episode: Episode | None = None) -> bytes:
+        """One observation frame -> the answer frame; `episode` (the connection's) is carried to the
+        steering and advanced when its choice is executed."""
         t0 = time.perf_counter()
+        episode = episode if episode is not None else Episode()
         if not isinstance(frame, bytes):
             raise Refused("expected a binary msgpack-numpy observation frame, got text")
         try:
@@ -140,7 +144,7 @@ class OpenpiProxy:
         t2 = time.perf_counter()
         plans = self._plans(answers)
         try:
-            reply = await self.target.steer(task, observation, plans, self.k, self.deadline_ms)
+            reply = await self.target.steer(task, observation, plans, self.k, self.deadline_ms, episode.sent(task))
             failure = "abstained: no candidate fits the task" if reply.get("abstain") else ""
         except Exception as err:  # a steering error of any kind: the robot still gets a chunk
             log.warning("steering failed: %s: %s", type(err).__name__, err)
@@ -149,9 +153,12 @@ class OpenpiProxy:
         if failure and self.on_failure == "refuse":
             raise Refused(f"{failure} (--on-failure refuse)")
         index = 0 if failure else _sample_of(reply, plans)
+        if not failure:  # the robot executes the chosen chunk; a fallback chunk is not the service's to narrate
+            episode.doc = reply.get("episode", episode.doc)
         answer = dict(answers[index])
         upstream_timing = answer.get("server_timing") if isinstance(answer.get("server_timing"), dict) else {}
-        answer["forewarn"] = _forewarn_entry(reply, index, failure, task)
+        answer["forewarn"] = {**_forewarn_entry(reply, index, failure, task),
+                              "episode_steps": len(episode.doc.get("steps", []))}
         timing = {f"upstream_{k}": float(v) for k, v in upstream_timing.items() if isinstance(v, int | float)}
         timing.update(upstream_ms=(t2 - t1) * 1e3, steer_ms=(t3 - t2) * 1e3)
         answer["server_timing"] = timing
@@ -177,6 +184,20 @@ class OpenpiProxy:
         if not np.all(np.isfinite(plans)):
             raise Refused(f"upstream chunks {key!r} hold NaN or infinite values")
         return plans
+
+
+class Episode:
+    """A robot connection's steering episode: the document the service last returned, restarted when the
+    robot's prompt changes (openpi's reset() sends nothing over the wire; a new connection does)."""
+
+    def __init__(self):
+        self.doc: dict = {}
+        self.task: str | None = None
+
+    def sent(self, task: str) -> dict:
+        if task != self.task:
+            self.doc, self.task = {}, task
+        return self.doc
 
 
 def _sample_of(reply: dict, plans: np.ndarray) -> int:

@@ -1,7 +1,7 @@
 """Where the proxy's choice is made: `bundle:DIR` in this process (models.steering, as `forewarn serve`
 loads the bundle), or a running `forewarn serve` over HTTP (http(s)://...) or zenoh (zenoh[:ENDPOINT]).
-Each answers a /steer document (chosen, plan, candidates, abstain, ...) and says what the bundle
-expects of a request (cameras, image size, proprio, horizon, action size)."""
+Each answers a /steer document (chosen, plan, candidates, abstain, ..., and the episode when one was
+given) and says what the bundle expects of a request (cameras, image size, proprio, horizon, action size)."""
 
 from __future__ import annotations
 
@@ -24,23 +24,33 @@ class InProcess:
     def __init__(self, directory: str, threshold: float | None = None):
         from models.bundle import Bundle
         from models.options import DEFAULT_OPTIONS, SteerOptions
+        from service.settings import Settings
 
+        self.settings = Settings()  # the episode key and limits, as `forewarn serve` reads them
         self.bundle = Bundle.load_for_serving(directory)
         self.expects = ModelSpec.from_bundle(self.bundle)
         self.options = DEFAULT_OPTIONS if threshold is None else SteerOptions(abstain_threshold=threshold)
         self.name = f"bundle:{directory}"
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="forewarn-steer")
 
-    def _steer(self, task: str, observation: dict, plans: np.ndarray, k: int) -> dict:
+    def _steer(self, task: str, observation: dict, plans: np.ndarray, k: int, episode: dict | None) -> dict:
         from models.steering import steer
+        from service import episode as episodes
         from service.responses import body
-        from service.schemas import ReturnFlags
+        from service.schemas import Episode, ReturnFlags
 
         decision = steer(self.bundle, observation, plans, task, k, self.options)
-        return {**body(decision, ReturnFlags()), "timings_ms": decision.stage_ms, "bundle": self.expects.bundle_id}
+        reply = {**body(decision, ReturnFlags()), "timings_ms": decision.stage_ms, "bundle": self.expects.bundle_id}
+        if episode is not None:
+            step = None if decision.abstain else {"narration": decision.candidates[decision.chosen].narration}
+            reply["episode"] = episodes.advance(Episode.model_validate(episode), step, task, self.expects.bundle_id,
+                                                self.settings)
+        return reply
 
-    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float) -> dict:
-        job = asyncio.get_running_loop().run_in_executor(self._worker, self._steer, task, observation, plans, k)
+    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float,
+                    episode: dict | None = None) -> dict:
+        job = asyncio.get_running_loop().run_in_executor(self._worker, self._steer, task, observation, plans, k,
+                                                         episode)
         try:
             return await asyncio.wait_for(asyncio.shield(job), deadline_ms / 1000)
         except TimeoutError:
@@ -70,10 +80,12 @@ class Remote:
                                  int(latent["n_states"]), int(latent["dim"]))
         self.name = target
 
-    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float) -> dict:
+    async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float,
+                    episode: dict | None = None) -> dict:
         from forewarn_client.client import DEADLINE_GRACE_S
 
-        call = asyncio.to_thread(self.client.steer, task, observation, plans, k=k, deadline_ms=deadline_ms)
+        call = asyncio.to_thread(self.client.steer, task, observation, plans, k=k, deadline_ms=deadline_ms,
+                                 episode=episode)
         try:
             return await asyncio.wait_for(call, deadline_ms / 1000 + DEADLINE_GRACE_S)
         except TimeoutError:

@@ -166,3 +166,15 @@ def test_chw_float_images_and_a_default_task_are_mapped_from_a_key_map_file(serv
            "state": rng.uniform(-1, 1, 8).astype(np.float32)}
     answer = robot(proxy).infer(obs)
     assert answer["forewarn"]["task"] == "serve the cup" and answer["forewarn"]["fallback"] is False
+
+
+def test_each_robot_connection_carries_its_own_steering_episode(servers, target, rng):
+    """Every executed chunk joins the connection's episode; a new connection (openpi's reset() sends
+    nothing over the wire) starts a new one, and so does a new prompt."""
+    proxy = servers.proxy([servers.upstream(Chunks()).url], target, samples=4, k=2)
+    policy = robot(proxy)
+    steps = [policy.infer(libero_observation(rng))["forewarn"]["episode_steps"] for _ in range(3)]
+    assert steps == [1, 2, 3]
+    assert robot(proxy).infer(libero_observation(rng))["forewarn"]["episode_steps"] == 1
+    other = libero_observation(rng, prompt="pick up the cup by its rim")
+    assert policy.infer(other)["forewarn"]["episode_steps"] == 1

@@ -30,7 +30,8 @@ SERVER_SETTINGS = {"api_key": API_KEY, "max_plans": 32, "max_k": 8, "max_task_ch
                    "max_batch": 4, "read_timeout_s": 2.0, "stats_interval_s": 0.5}
 # schemathesis builds requests up to the limits: a few plans of 64 x 8, short strings
 SMALL_SETTINGS = {"max_plans": 4, "max_k": 4, "max_task_chars": 40, "max_narrations": 4, "default_k": 2,
-                  "narration_tokens": 4, "queue_size": 16, "max_batch": 4}
+                  "narration_tokens": 4, "queue_size": 16, "max_batch": 4, "max_episode_steps": 4,
+                  "episode_key": "st-episode-key"}
 
 
 def zenoh_session(connect: list[str], extra: dict | None = None):

@@ -5,10 +5,19 @@ CLI loads it with SCHEMATHESIS_HOOKS=tests.reliability.st_hooks."""
 from __future__ import annotations
 
 import json
+import os
+import re
 
 import schemathesis
 from forewarn_client import codec
 
+from service.episode import signature
+
+# an episode with steps carries an HMAC that no schema can state: the small server's episode key, and
+# its bundle id (the tests put it in this variable), sign generated episodes as the service would
+EPISODE_KEY = "st-episode-key"
+BUNDLE_ID_VARIABLE = "FOREWARN_ST_BUNDLE_ID"
+HEX_SIGNATURE = re.compile(r"^[0-9a-f]{64}$")
 INT_RANGE = (-2**63, 2**64 - 1)  # what msgpack can carry
 
 
@@ -33,3 +42,30 @@ def _msgpack(ctx, value) -> bytes:
 @schemathesis.deserializer(codec.MSGPACK)
 def _unpack(ctx, response):
     return json.loads(codec.encode_json(codec.decode_msgpack(response.content)))
+
+
+def signed(body):
+    """`body` with its episode signed, where the steps are well-formed and the signature is a hex digest
+    or missing, so that schema-valid steer requests stay acceptable while every other field is fuzzed;
+    a signature the schema refuses (not hex, not a string) is left for the server to refuse."""
+    episode = body.get("episode") if isinstance(body, dict) else None
+    task = body.get("task") if isinstance(body, dict) else None
+    if not (isinstance(episode, dict) and isinstance(task, str) and isinstance(episode.get("steps"), list)
+            and episode["steps"] and set(episode) <= {"steps", "signature"}
+            and all(isinstance(s, dict) and set(s) == {"narration"} and isinstance(s["narration"], str)
+                    for s in episode["steps"])):
+        return body
+    given = episode.get("signature")
+    if given is not None and not (isinstance(given, str) and HEX_SIGNATURE.match(given)):
+        return body
+    try:
+        signature_ = signature(EPISODE_KEY.encode(), task, os.environ[BUNDLE_ID_VARIABLE], episode["steps"])
+    except (UnicodeEncodeError, ValueError):  # lone surrogates: the server refuses them before the signature
+        return body
+    return {**body, "episode": {**episode, "signature": signature_}}
+
+
+@schemathesis.hook
+def before_call(ctx, case, kwargs):
+    """Every phase's cases (the CLI's coverage phase too) pass here before they are sent."""
+    case.body = signed(case.body)

@@ -35,7 +35,7 @@ from schemathesis.checks import (
 from schemathesis.config import SchemathesisConfig
 
 from service.request_schema import NOT_BLANK, is_blank
-from tests.reliability import st_hooks  # noqa: F401 - registers the msgpack serializer and deserializer
+from tests.reliability import st_hooks  # registers the msgpack codec and the episode signing
 from tests.reliability.conftest import API_KEY, AUTH, REPO, SMALL_SETTINGS
 from tests.reliability.test_corpus import PROBLEM_FIELDS
 
@@ -48,6 +48,8 @@ CHECKS = [status_code_conformance, content_type_conformance, response_schema_con
           negative_data_rejection, positive_data_acceptance]
 @pytest.fixture(scope="module")
 def served_schema(small_server):
+    os.environ[st_hooks.BUNDLE_ID_VARIABLE] = httpx.get(f"{small_server.url}/info", headers=AUTH,
+                                                        timeout=10).json()["bundle"]["id"]
     doc = httpx.get(f"{small_server.url}/openapi.json", timeout=10).json()
     return schemathesis.openapi.from_dict(doc, config=SchemathesisConfig.from_path(ST_CONFIG))
 
@@ -128,7 +130,7 @@ def test_generated_requests_get_no_5xx_and_problem_documents(method, path, serve
     assert total >= (2 * EXAMPLES_PER_MODE - 20 if post else 1)
 
 
-def test_st_run_checks_all_finds_no_failure(small_server, tmp_path):
+def test_st_run_checks_all_finds_no_failure(small_server, served_schema, tmp_path):
     """The schemathesis CLI as a user runs it: every check and phase, against the server and the
     document it serves."""
     st = Path(sys.executable).with_name("st")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from examples.so101.env import SimState
-from examples.so101.outcomes import DESCRIPTIONS, STEP_FITS, segment_category
+from examples.so101.outcomes import DESCRIPTIONS, STEP_FITS, fits_in_context, segment_category
 
 TABLE, GOAL = 0.015, np.array([0.25, 0.05, 0.015])
 TRAINING, LOW, HIGH = DESCRIPTIONS
@@ -36,6 +36,7 @@ def carried(rises):
     (held([0.03, 0.04, 0.05, 0.06]), "rising"),
     (held([0.03, 0.05, 0.06, 0.06]), "lift"),
     (held([0.06, 0.08, 0.10, 0.12]), "lift_high"),
+    (held([0.09, 0.07, 0.05, 0.04]), "lift"),  # held and lowered from 9 cm: never high, nor low any more
     ([state(above=0.05, jaw=1.0), state(above=0.03, jaw=1.0), state(above=0.015, jaw=1.0)], "lowered"),
     ([state(above=0.015, jaw=1.0)] * 3, "stays_open"),
     (held([0.035, 0.035, 0.02], xy=GOAL[:2]) + [state(block_xy=GOAL[:2], jaw=1.0, placed=True)], "place_low"),
@@ -58,3 +59,25 @@ def test_each_description_accepts_only_the_steps_that_keep_it_reachable():
     assert {"rising", "lift", "lift_high", "place_mid"}.isdisjoint(STEP_FITS[LOW])
     assert {"lift", "carry_low", "place_low", "place_mid"}.isdisjoint(STEP_FITS[HIGH])
     assert "stays_open" not in STEP_FITS[TRAINING] | STEP_FITS[LOW] | STEP_FITS[HIGH]
+
+
+def test_the_episode_so_far_decides_what_still_fits():
+    # once the block has been high, "lift high" needs nothing more of how it is carried to the goal
+    assert not fits_in_context(HIGH, ["approach", "grasp"], "place_low")
+    assert fits_in_context(HIGH, ["approach", "grasp", "lift_high"], "place_low")
+    # once it rose above 5 cm, "keep it low" is out of reach whatever comes next
+    assert fits_in_context(LOW, ["grasp", "carry_low"], "place_low")
+    assert not fits_in_context(LOW, ["grasp", "rising"], "place_low")
+    # a step that goes nowhere fits no description, whatever came before
+    assert not any(fits_in_context(d, ["grasp"], "stays_open") for d in DESCRIPTIONS)
+
+
+def test_the_context_chooser_takes_the_step_that_moves_the_task_forward():
+    from bench.so101_ceiling import pick
+
+    rng = np.random.default_rng(0)
+    # the open jaws lowered around the block fit, but the grasp is further along
+    assert pick("context", LOW, ["approach"], ["lowered", "grasp", "push"], rng) == 1
+    # after a high lift, a low carry onto the goal is the way to finish "lift high"
+    assert pick("context", HIGH, ["grasp", "lift_high"], ["place_low", "drop", "away"], rng) == 0
+    assert pick("fits", HIGH, ["grasp", "lift_high"], ["place_low", "drop", "lift_high"], rng) == 2

@@ -411,10 +411,13 @@ class Client:
         raise last
 
     def steer(self, task: str, observation: dict, plans, k: int | None = None, deadline_ms: float | None = None,
-              request_id: str | None = None, return_plans: bool = True, return_latents: bool = False) -> dict:
+              request_id: str | None = None, return_plans: bool = True, return_latents: bool = False,
+              episode: dict | None = None) -> dict:
+        """`episode`: {} to start one, then the answer's `episode` after executing its chosen plan (the
+        service keeps no memory of it); None decides on this observation alone."""
         body = _drop_none({"task": task, "observation": _as_observation(observation),
                            "plans": np.asarray(plans, dtype=np.float32), "k": k, "deadline_ms": deadline_ms,
-                           "request_id": request_id})
+                           "request_id": request_id, "episode": episode})
         if not return_plans or return_latents:
             body["return"] = {"plans": return_plans, "latents": return_latents}
         return self.request("steer", body)

@@ -7,7 +7,8 @@
 them to /steer (HTTP or zenoh, whatever the Client speaks) and returns the plan the service chose. When
 the service cannot be reached, answers an error or abstains (no candidate fits the task), the robot
 still gets a plan: the policy's own choice (`fallback`, by default its first sample), and the reason is
-logged and kept in `last`. Camera frames of another size are squared with `square` (image_size=...),
+logged and kept in `last`. The episode so far travels with each request (`reset()` starts a new one).
+Camera frames of another size are squared with `square` (image_size=...),
 as `forewarn bundle build` squared the dataset's."""
 
 from __future__ import annotations
@@ -63,17 +64,53 @@ def abstain_reason(reply: dict) -> str:
                                                                if violated else "")
 
 
+def episode_refused(error: ServerError) -> str | None:
+    """The reason a 422 gives for the request's episode, or None when the episode is not what it refuses."""
+    if error.status != 422:
+        return None
+    return next((e.get("msg", "") for e in error.errors if list(e.get("loc", []))[:2] == ["body", "episode"]), None)
+
+
 class SteeredPolicy:
     """`image_size`: square the observation's camera frames (`square`) before sending them, for cameras
-    that are not already at the bundle's image size (GET /info: observation.image_shape)."""
+    that are not already at the bundle's image size (GET /info: observation.image_shape).
+
+    The episode travels with every request (`episode`): the service returns it with the chosen step
+    appended, and it is kept only when that plan is the one executed (a fallback plan is not the
+    service's to narrate). `reset()` starts a new episode, as at the start of each robot episode. An
+    episode the service refuses (a replica with another episode key, another bundle) is started anew
+    once; a server that predates episodes is asked without one."""
 
     def __init__(self, policy: Callable[[dict], np.ndarray], task: str, client: Client, *, k: int | None = None,
                  deadline_ms: float | None = None, image_size: int | None = None,
-                 fallback: Callable[[np.ndarray, dict], np.ndarray] = first_plan):
+                 fallback: Callable[[np.ndarray, dict], np.ndarray] = first_plan, episodes: bool = True):
         self.policy, self.task, self.client = policy, task, client
         self.k, self.deadline_ms, self.image_size, self.fallback = k, deadline_ms, image_size, fallback
         self.last: Decision | None = None
         self.counts = {"service": 0, "fallback": 0}
+        self.episode: dict | None = {} if episodes else None
+
+    def reset(self) -> None:
+        """A new robot episode: the next request starts a new steering episode."""
+        if self.episode is not None:
+            self.episode = {}
+
+    def _steer(self, observation: dict, plans: np.ndarray) -> dict:
+        try:
+            return self.client.steer(self.task, observation, plans, k=self.k, deadline_ms=self.deadline_ms,
+                                     episode=self.episode)
+        except ServerError as e:
+            reason = episode_refused(e) if self.episode is not None else None
+            if reason is None:
+                raise
+            if "extra inputs" in reason.lower():
+                log.warning("the service does not take episodes; steering each chunk on its own")
+                self.episode = None
+            else:
+                log.warning("the service refused the episode (%s); starting a new one", reason)
+                self.episode = {}
+            return self.client.steer(self.task, observation, plans, k=self.k, deadline_ms=self.deadline_ms,
+                                     episode=self.episode)
 
     def __call__(self, observation: dict) -> np.ndarray:
         plans = np.asarray(self.policy(observation), dtype=np.float32)
@@ -84,11 +121,13 @@ class SteeredPolicy:
             sent = {**observation, "images": {c: square(np.asarray(img), self.image_size)
                                               for c, img in observation["images"].items()}}
         try:
-            reply = self.client.steer(self.task, sent, plans, k=self.k, deadline_ms=self.deadline_ms)
+            reply = self._steer(sent, plans)
         except (TransportError, ServerError) as e:
             return self._fall_back(plans, observation, f"service unavailable: {e}")
         if reply.get("abstain"):
             return self._fall_back(plans, observation, abstain_reason(reply), reply)
+        if self.episode is not None:
+            self.episode = reply.get("episode", self.episode)
         return self._decide(Decision(np.asarray(reply["plan"], dtype=np.float32), "service", reply=reply))
 
     def _fall_back(self, plans: np.ndarray, observation: dict, reason: str, reply: dict | None = None) -> np.ndarray:

@@ -44,6 +44,8 @@ spec:
               valueFrom: {fieldRef: {fieldPath: metadata.name}}
             - name: FOREWARN_API_KEY  # create it first: docs/deployment.md, "4. Kubernetes"
               valueFrom: {secretKeyRef: {name: forewarn-api-key, key: api-key}}
+            - name: FOREWARN_EPISODE_KEY  # the same on every replica, so that any one continues an episode
+              valueFrom: {secretKeyRef: {name: forewarn-episode-key, key: episode-key}}
           # loading and warming up the bundle: up to 60 x 5 s before the other probes begin (the Cup
           # bundle took 9 s on 2 cores; the image's HEALTHCHECK allows 180 s)
           startupProbe:
