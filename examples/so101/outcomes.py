@@ -88,7 +88,7 @@ def segment_category(states: list[SimState]) -> str:
     if first.rise > 0.01 and last.rise < 0.005:
         return "drop"
     if top > 0.01:
-        if last.rise > LIFTED_HIGH:  # still up there: a plan that starts high and comes down is no lift high
+        if top > LIFTED_HIGH:
             return "lift_high"
         rising = last.rise - states[-2].rise > 0.004  # at the end: how high it goes is the next plan's to set
         if top <= LOW:

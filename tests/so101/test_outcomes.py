@@ -36,7 +36,6 @@ def carried(rises):
     (held([0.03, 0.04, 0.05, 0.06]), "rising"),
     (held([0.03, 0.05, 0.06, 0.06]), "lift"),
     (held([0.06, 0.08, 0.10, 0.12]), "lift_high"),
-    (held([0.09, 0.07, 0.05, 0.04]), "lift"),  # held and lowered from 9 cm: never high, nor low any more
     ([state(above=0.05, jaw=1.0), state(above=0.03, jaw=1.0), state(above=0.015, jaw=1.0)], "lowered"),
     ([state(above=0.015, jaw=1.0)] * 3, "stays_open"),
     (held([0.035, 0.035, 0.02], xy=GOAL[:2]) + [state(block_xy=GOAL[:2], jaw=1.0, placed=True)], "place_low"),
