@@ -61,14 +61,15 @@ def _row(r: dict) -> str:
     kinds = " | ".join(f"{q['by_kind'].get(k, {}).get('accuracy', float('nan')):.3f}"
                        for k in requirements_eval.KINDS)
     return (f"| {r['reading']} | {r['split']} | {q['accuracy']:.3f} | {per} | {kinds} | "
-            f"{q['violations_rejected']:.3f} | {q['fulfilling_accepted']:.3f} | {s['flip_rate']:.3f} |")
+            f"{q['forbidden_chosen']:.3f} | {q['violations_rejected']:.3f} | {q['fulfilling_accepted']:.3f} | "
+            f"{s['flip_rate']:.3f} |")
 
 
 def markdown(rows: list[dict], source: str) -> str:
     head = ["### How the verifier reads an instruction (" + source + ", simulator phrasings)", "",
             "| reading | split | requirements: accuracy | cup | fork | " + " | ".join(requirements_eval.KINDS)
-            + " | violations p < thr | fulfilling p >= thr | sensitivity flip rate |",
-            "|---" * (8 + len(requirements_eval.KINDS)) + "|"]
+            + " | forbidden part chosen | violations p < thr | fulfilling p >= thr | sensitivity flip rate |",
+            "|---" * (9 + len(requirements_eval.KINDS)) + "|"]
     return "\n".join(head + [_row(r) for r in rows]) + "\n"
 
 

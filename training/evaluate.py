@@ -261,7 +261,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = rq.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
     src.add_argument("--cross-encoder", type=Path, help="a train-cross-encoder verifier directory")
-    rq.add_argument("--requirements", choices=["clauses", "whole", "both"],
+    rq.add_argument("--requirements", choices=["whole", "sentences", "clauses", "polarity"],
                     help="how the cross-encoder reads an instruction (default: the bundle's)")
     rq.add_argument("--objects", nargs="+", choices=["cup", "fork"], help="item objects (default: the bundle's task's)")
     rq.add_argument("--split", choices=["eval", "dev"], default="eval")

@@ -12,6 +12,8 @@ rules apply) and the place alone (only the release rules apply).
 Per item and view, up to `combinations` candidate sets, each with one narration per behaviour (drawn
 from the simulator's phrasings, or from the bundle's narrator's own narrations of held-out windows):
 - accuracy: the share of sets whose top choice fulfils the instruction;
+- forbidden chosen: of the sets whose instruction forbids a part ("part!="), the share whose top choice
+  holds it (the failure users fear most: 0 is right);
 - the failure monitor, at the threshold: violations (a behaviour that reaches the goal but breaks a
   stated requirement) with p_success below it, goal failures below it, fulfilling behaviours at or
   above it.
@@ -169,14 +171,18 @@ def evaluate(verifier, items: Sequence[Item], texts: Mapping[str, Mapping[tuple[
             if "fulfils" not in verdicts or verdicts.count("fulfils") == len(verdicts):
                 continue
             for cands in _sets(present, texts[item.object], combinations, rng):
-                jobs.append((n, view, verdicts, cands))
-    judged = verifier.judge_many([(items[n].text, cands) for n, _, _, cands in jobs])
+                jobs.append((n, view, verdicts, cands, present))
+    asked = [(items[job[0]].text, job[3]) for job in jobs]
+    judged = verifier.judge_many(asked)
     chosen = ([int(p.argmax()) for p in judged] if getattr(verifier, "choice_from_judge", False) else
-              [int(c.argmax()) for c in verifier.choose_many([(items[n].text, cands) for n, _, _, cands in jobs])])
-    per = defaultdict(lambda: {"right": [], "violates": [], "fails": [], "fulfils": []})
-    for (n, view, verdicts, _), p, c in zip(jobs, judged, chosen, strict=True):
+              [int(c.argmax()) for c in verifier.choose_many(asked)])
+    per = defaultdict(lambda: {"right": [], "violates": [], "fails": [], "fulfils": [], "forbidden": []})
+    for (n, view, verdicts, _, behaviours), p, c in zip(jobs, judged, chosen, strict=True):
         cell = per[(n, view)]
         cell["right"].append(float(verdicts[c] == "fulfils"))
+        forbidden = {r[6:] for r in items[n].requires if r.startswith("part!=")} if view != "place" else set()
+        if forbidden:  # the top choice holds a part the instruction forbids
+            cell["forbidden"].append(float(behaviours[c].facts.part in forbidden))
         for v, x in zip(verdicts, p.tolist(), strict=True):
             cell[v].append(float(x >= threshold) if v == "fulfils" else float(x < threshold))
     scored = [(items[n], view, cell) for (n, view), cell in per.items()]
@@ -200,10 +206,11 @@ def evaluate(verifier, items: Sequence[Item], texts: Mapping[str, Mapping[tuple[
 def _summary(cells: Sequence[dict]) -> dict:
     """Accuracy: the mean over item-views of their share of right choices; the monitor's rates pool
     every judged behaviour."""
-    pooled = {k: [x for c in cells for x in c[k]] for k in ("violates", "fails", "fulfils")}
+    pooled = {k: [x for c in cells for x in c[k]] for k in ("violates", "fails", "fulfils", "forbidden")}
     return {"n": len(cells), "accuracy": _mean([_mean(c["right"]) for c in cells]),
             "violations_rejected": _mean(pooled["violates"]), "failures_rejected": _mean(pooled["fails"]),
-            "fulfilling_accepted": _mean(pooled["fulfils"]), "violations": len(pooled["violates"])}
+            "fulfilling_accepted": _mean(pooled["fulfils"]), "violations": len(pooled["violates"]),
+            "forbidden_chosen": _mean(pooled["forbidden"]), "forbidding_sets": len(pooled["forbidden"])}
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -211,8 +218,8 @@ def _mean(xs: Sequence[float]) -> float:
 
 
 def markdown(report: dict, title: str) -> str:
-    head = ("| group | item-views | accuracy | violations p < thr | failures p < thr | fulfilling p >= thr |\n"
-            "|---|---|---|---|---|---|")
+    head = ("| group | item-views | accuracy | forbidden part chosen | violations p < thr | failures p < thr | "
+            "fulfilling p >= thr |\n|---|---|---|---|---|---|---|")
     rows = [f"### {title}", "", head, _row("all", report)]
     for key in ("by_object", "by_object_class", "by_view", "by_kind", "by_class"):
         rows += [_row(g, s) for g, s in report[key].items()]
@@ -225,7 +232,8 @@ def markdown(report: dict, title: str) -> str:
 
 
 def _row(group: str, s: dict) -> str:
-    return (f"| {group} | {s['n']} | {s['accuracy']:.3f} | {s['violations_rejected']:.3f} ({s['violations']}) | "
+    return (f"| {group} | {s['n']} | {s['accuracy']:.3f} | {s['forbidden_chosen']:.3f} ({s['forbidding_sets']}) | "
+            f"{s['violations_rejected']:.3f} ({s['violations']}) | "
             f"{s['failures_rejected']:.3f} | {s['fulfilling_accepted']:.3f} |")
 
 

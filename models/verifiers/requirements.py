@@ -87,6 +87,53 @@ def split(task: str) -> Requirements:
     return Requirements(tuple(parts), texts)
 
 
+# a clause that forbids a part: its cue, then the part ("stay clear of the mug's rim when you lift it",
+# "keep your gripper off the prongs while ...", "never by the handle", "don't let your fingers near the ear")
+_HOLDER = r"(?:(?:your|the|its|my)\s+)?(?:gripper|grippers|fingers?|hands?|jaws?|claws?|robot)"
+FORBIDS_PART = re.compile(
+    r"\b(?:keep\s+(?:" + _HOLDER + r"\s+)?(?:off(?:\s+of)?|away\s+from|clear\s+of)|hands\s+off"
+    r"|st(?:ay|eer)\s+(?:clear\s+of|away\s+from)|avoid(?:\s+(?:touching|grabbing|holding|gripping))?"
+    r"|without\s+(?:touching|grabbing|holding|gripping)|(?:never|not)\s+(?:touch|grab|hold|grip|take)(?:\s+it)?"
+    r"(?:\s+(?:by|at))?|(?:never|not)\s+(?:by|at)|(?:don'?t|do\s+not)\s+(?:touch|grab|hold|grip|take)(?:\s+it)?"
+    r"(?:\s+(?:by|at))?|(?:don'?t|do\s+not)\s+let\s+" + _HOLDER + r"\s+(?:near|touch|go\s+near)"
+    r"|anywhere\s+but|anything\s+but)\s+(?P<part>(?:the|its|their|a|an)\s+[\w'’ -]+?)"
+    r"(?=\s+(?:when|while|as|before|after|if|so|because|or|then|during)\b|\s*$)", re.IGNORECASE)
+
+
+def forbidden_part(clause: str) -> tuple[str, str] | None:
+    """(the part a clause forbids, what the clause asks besides: "stay clear of the mug's rim when you
+    lift it" -> ("the mug's rim", "lift it")), or None when it forbids no part."""
+    m = FORBIDS_PART.search(clause)
+    if not m:
+        return None
+    rest = re.sub(r"^(?:when|while|as|before|after|if|during)\s+(?:you\s+)?", "", clause[m.end():].strip(" ,"),
+                  flags=re.IGNORECASE)
+    return m.group("part").strip(), rest
+
+
+@dataclass(frozen=True)
+class Polarity:
+    """An instruction read with its polarity: what it asks for (the instruction without its forbidding
+    words) and each part it forbids as (the clause, the part asked for: "hold it by the rim"), which a
+    narration must NOT fulfil."""
+
+    asked: str
+    forbidden: tuple[tuple[str, str], ...]
+
+
+def read_polarity(task: str) -> Polarity:
+    """"Stay clear of the mug's rim when you lift it" asks to lift it and forbids holding it by the rim;
+    of a clause that forbids a part, what it asks besides is kept ("keep off the prongs while you move the
+    fork into the bowl": move the fork into the bowl). An instruction that forbids no part is asked whole."""
+    parts = clauses(task)
+    forbids = [forbidden_part(c) for c in parts]
+    if not any(forbids):
+        return Polarity(task.strip(), ())
+    asked = ", ".join(c if f is None else f[1] for c, f in zip(parts, forbids, strict=True) if f is None or f[1])
+    return Polarity(asked or task.strip(),
+                    tuple((c, f"hold it by {f[0]}") for c, f in zip(parts, forbids, strict=True) if f is not None))
+
+
 def sentences(narration: str) -> list[str]:
     """The narration's sentences (one, for the narration of one phase)."""
     return [x for x in NARRATION_SENTENCE.split(narration.strip()) if x] or [narration.strip()]

@@ -129,6 +129,36 @@ def test_the_shipped_verifier_fails_a_behaviour_that_breaks_either_requirement_a
     assert all(model.check_many([(task, [low, high, tines])], threshold=1.01)[0].violated)
 
 
+def test_read_with_polarity_an_instruction_asks_for_some_things_and_forbids_parts():
+    from models.verifiers.requirements import forbidden_part, read_polarity
+
+    r = read_polarity("Steer clear of the handle while you move the fork into the bowl, and go gently.")
+    assert r.asked == "move the fork into the bowl, go gently"
+    assert r.forbidden == (("Steer clear of the handle while you move the fork into the bowl",
+                            "hold it by the handle"),)
+    assert forbidden_part("never by the rim") == ("the rim", "")
+    assert forbidden_part("don't let your fingers near the ear") == ("the ear", "")
+    assert forbidden_part("hold it by the handle") is None
+    # nothing forbidden: the instruction whole, as the sentences reading reads it
+    assert read_polarity("Pick up the cup by its handle.").forbidden == ()
+
+
+def test_read_with_polarity_the_shipped_verifier_rejects_the_forbidden_part_and_names_its_clause():
+    from pathlib import Path
+
+    from training.sensitivity import sim_texts
+
+    shipped = Path(__file__).resolve().parents[2] / "bundles" / "fork" / "verifier_cross_encoder"
+    model = CrossEncoder.load(shipped, requirements="polarity")
+    task = "Steer clear of the handle while you move the fork into the bowl."
+    handle, tines = (f"{sim_texts('fork', p)[0]} {sim_texts('fork', 'placed_in_bowl')[0]}"
+                     for p in ("handle_pick", "tines_pick"))
+    checked = model.check_many([(task, [handle, tines])])[0]
+    assert checked.p_success[0] < 0.5 <= checked.p_success[1]
+    assert checked.violated == ["Steer clear of the handle while you move the fork into the bowl", None]
+    assert int(model.choose_many([(task, [handle, tines])])[0].argmax()) == 1
+
+
 def test_the_naming_pass_reads_the_failed_sentences_under_the_clauses_that_ask_something():
     """Courtesy clauses ("Hello", "Thanks!") are listed among the requirements but never scored or named;
     the goal always is; of a failing episode, only the sentence the task failed is read again."""
