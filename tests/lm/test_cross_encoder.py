@@ -10,6 +10,7 @@ import torch
 
 from models.bundle import Bundle, BundleError
 from models.verifiers.cross_encoder import BUNDLE_DIR, CONFIG_FILE, CrossEncoder
+from models.verifiers.requirements import read_polarity
 
 TASK = "Pick up the cup by its handle."
 CANDS = ["The robot grasps the cup by the handle and lifts it.", "The gripper knocks the cup over."]
@@ -115,11 +116,11 @@ def test_the_shipped_verifier_fails_a_behaviour_that_breaks_either_requirement_a
     low, high, tines = (f"{sim_texts('fork', p)[0]} {sim_texts('fork', q)[0]}" for p, q in (
         ("handle_pick", "placed_in_bowl"), ("handle_pick", "dropped_into_bowl"), ("tines_pick", "placed_in_bowl")))
     model = CrossEncoder.load(shipped)
-    assert model.requirements == "sentences"
+    assert model.requirements == "polarity"
     model.requirements = "whole"
     whole = model.check_many([(task, [low, high, tines])])[0]
     assert whole.p_success[1] >= 0.5 and whole.violated[1] is None
-    for reading in ("sentences", "clauses"):
+    for reading in ("polarity", "sentences", "clauses"):
         model.requirements = reading
         checked = model.check_many([(task, [low, high, tines])])[0]
         assert checked.requirements == ("Put the fork in the bowl", "Handle only", "gently please")
@@ -157,6 +158,26 @@ def test_read_with_polarity_the_shipped_verifier_rejects_the_forbidden_part_and_
     assert checked.p_success[0] < 0.5 <= checked.p_success[1]
     assert checked.violated == ["Steer clear of the handle while you move the fork into the bowl", None]
     assert int(model.choose_many([(task, [handle, tines])])[0].argmax()) == 1
+
+
+def test_with_polarity_an_instruction_that_forbids_no_part_reads_as_by_sentences():
+    """So every closed-loop spec and monitor task that forbids no part is judged as before the default
+    changed: the same p_success, requirements and violated names."""
+    from pathlib import Path
+
+    from training.requirements_eval import sim_candidates
+    from training.sensitivity import load_pairs
+
+    shipped = Path(__file__).resolve().parents[2] / "bundles" / "fork" / "verifier_cross_encoder"
+    polarity, sentences = (CrossEncoder.load(shipped, requirements=r) for r in ("polarity", "sentences"))
+    narrations = [texts[0] for texts in sim_candidates("fork").values()][:6]
+    tasks = [t for p in load_pairs() if p.object == "fork" for t in (p.first, p.second)][:12]
+    tasks = [t for t in tasks if not read_polarity(t).forbidden]
+    assert len(tasks) >= 6
+    items = [(t, narrations) for t in tasks]
+    for a, b in zip(polarity.check_many(items), sentences.check_many(items), strict=True):
+        torch.testing.assert_close(a.p_success, b.p_success)
+        assert (a.requirements, a.violated) == (b.requirements, b.violated)
 
 
 def test_the_naming_pass_reads_the_failed_sentences_under_the_clauses_that_ask_something():
