@@ -62,3 +62,10 @@ def advance(episode: Episode, step: dict | None, task: str, bundle_id: str, sett
     steps = steps[-settings.max_episode_steps:]
     return {"steps": steps,
             "signature": signature(settings.episode_signing_key(), task, bundle_id, steps) if steps else None}
+
+
+def answered(episode: Episode, decision, task: str, bundle_id: str, settings: Settings) -> dict:
+    """The episode a steer answer returns: the chosen candidate's narration appended, nothing when the
+    decision abstained (the robot does not execute it)."""
+    step = None if decision.abstain else {"narration": decision.candidates[decision.chosen].narration}
+    return advance(episode, step, task, bundle_id, settings)

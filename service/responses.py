@@ -38,7 +38,6 @@ def document(request_id: str, result: Decision | Narrated | Verified, request, t
              batch_size: int, batch_candidates: int, bundle_id: str, settings: Settings) -> dict:
     doc = {"request_id": request_id, **body(result, getattr(request, "return_", None))}
     if getattr(request, "episode", None) is not None:
-        step = None if result.abstain else {"narration": result.candidates[result.chosen].narration}
-        doc["episode"] = episode.advance(request.episode, step, request.task, bundle_id, settings)
+        doc["episode"] = episode.answered(request.episode, result, request.task, bundle_id, settings)
     return {**doc, "timings_ms": timings_ms, "batch": {"size": batch_size, "candidates": batch_candidates},
             "bundle": bundle_id}

@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 
 from models.options import DEFAULT_K
+from models.verifiers.cross_encoder import REQUIREMENTS
 from models.verifiers.local import LocalVerifier
 from training.eval_narration import EPISODE_SETS, run_ceiling, run_narration
 
@@ -261,7 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = rq.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", type=Path, help="a bundle (its verifier, on its task's objects)")
     src.add_argument("--cross-encoder", type=Path, help="a train-cross-encoder verifier directory")
-    rq.add_argument("--requirements", choices=["whole", "sentences", "clauses", "polarity"],
+    rq.add_argument("--requirements", choices=REQUIREMENTS,
                     help="how the cross-encoder reads an instruction (default: the bundle's)")
     rq.add_argument("--objects", nargs="+", choices=["cup", "fork"], help="item objects (default: the bundle's task's)")
     rq.add_argument("--split", choices=["eval", "dev"], default="eval")

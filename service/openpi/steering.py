@@ -42,9 +42,8 @@ class InProcess:
         decision = steer(self.bundle, observation, plans, task, k, self.options)
         reply = {**body(decision, ReturnFlags()), "timings_ms": decision.stage_ms, "bundle": self.expects.bundle_id}
         if episode is not None:
-            step = None if decision.abstain else {"narration": decision.candidates[decision.chosen].narration}
-            reply["episode"] = episodes.advance(Episode.model_validate(episode), step, task, self.expects.bundle_id,
-                                                self.settings)
+            reply["episode"] = episodes.answered(Episode.model_validate(episode), decision, task,
+                                                 self.expects.bundle_id, self.settings)
         return reply
 
     async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float,
