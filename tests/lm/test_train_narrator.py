@@ -298,7 +298,7 @@ def test_sim_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
     assert set(items) == {s.name for s in shipped_specs("cup")}
     handle, rim = {NARR["handle_lift"]}, {NARR["rim_lift"]}
     accepted = {"cup_serve": handle, "cup_oily_handle": rim, "cup_drink_soon": handle, "cup_dentist": handle,
-                "cup_varnished_handle": rim, "cup_rim_upright": rim}
+                "cup_varnished_handle": rim, "cup_rim_upright": rim, "cup_avoid_handle": rim}
     assert set(accepted) == set(items)
     for name, its in items.items():
         assert len(its) == 6
