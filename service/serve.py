@@ -15,7 +15,7 @@ import typing
 log = logging.getLogger("forewarn.serve")
 
 # a secret on a command line is visible to every user of the machine: environment only
-NOT_A_FLAG = {"api_key"}
+NOT_A_FLAG = {"api_key", "episode_key"}
 ALIASES = {"zenoh_multicast_scouting": "--no-multicast"}  # a short "off" flag kept beside the generated pair
 
 

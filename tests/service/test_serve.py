@@ -155,3 +155,16 @@ def test_the_forewarn_command_keeps_openmp_spins_short_unless_told_otherwise():
         out = subprocess.run([sys.executable, "-c", code], env=run_env, capture_output=True, text=True, check=True,
                              cwd=REPO)
         assert out.stdout.strip() == expected
+
+
+@pytest.mark.parametrize("secret", ["--api-key", "--episode-key"])
+def test_no_key_is_a_flag_since_a_command_line_is_visible_to_every_user(secret):
+    import argparse
+
+    from service.serve import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert secret not in parser.format_help()
+    with pytest.raises(SystemExit):
+        parser.parse_args([secret, "k"])
