@@ -332,6 +332,16 @@ components:
           type: string
           maxLength: 2000
           pattern: '[^\u0009\u000a\u000b\u000c\u000d\u001c\u001d\u001e\u001f\u0020\u0085\u00a0\u1680\u2000\u2001\u2002\u2003\u2004\u2005\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000\ufeff]'
+        progress:
+          anyOf:
+          - maximum: 1.0
+            minimum: 0.0
+            type: number
+          - type: 'null'
+          default: null
+          description: how far along the task the episode stood after this step (0 to 1), from the bundle's
+            progress table; absent where the bundle has none
+          title: Progress
       required:
       - narration
       title: EpisodeStep
@@ -709,6 +719,15 @@ components:
           description: the requirement judged violated (the lowest-scored one) when ok is false, else
             null
           title: Violated
+        progress:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          description: 'in an episode, with a bundle progress table: how far along the task this plan''s
+            step would leave the episode (0 to 1); the choice takes the acceptable plan that advances
+            it most'
+          title: Progress
         latents:
           anyOf:
           - description: '[n_states, D] float32'

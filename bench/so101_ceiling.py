@@ -9,6 +9,8 @@ narrator stand between a plan and its narration. Choosers:
             (fits_in_context), the chooser of a verifier that reads the episode
   verifier  the candidate whose true narration a cross-encoder judges best, as the service chooses
             (the policy's first sample when none reaches the threshold, as SteeredPolicy falls back)
+  verifier_context  of the candidates whose true narration the cross-encoder accepts after the episode's
+            true narrations so far, the one furthest along (PROGRESS), as the service chooses in an episode
 
 `fits` bounds what judging steps by whether they fit can do with this base policy; `verifier` is the
 verifier stage's closed loop with perfect narrations. A diagnosis, never a selection.
@@ -28,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from examples.so101.env import MAX_STEPS, So101
-from examples.so101.outcomes import DESCRIPTIONS, NARRATIONS, PROGRESS, STEP_FITS, fits_in_context, segment_category
+from examples.so101.outcomes import NARRATIONS, PROGRESS, SCORED, STEP_FITS, fits_in_context, segment_category
 from examples.so101.policy import ModePolicy
 from examples.so101.run import episode
 
@@ -64,8 +66,15 @@ def pick(chooser: str, description: str, history: list[str], steps: list[str], r
     return int(rng.choice(fitting))
 
 
+def judged_in_context(verifier, description: str, history: list[str], steps: list[str]) -> list[float]:
+    """p_success of each candidate's true narration after the executed steps' true narrations."""
+    distinct = list(dict.fromkeys(steps))
+    p = verifier.judge_many([(description, [NARRATIONS[s] for s in distinct])], [[NARRATIONS[h] for h in history]])
+    return [dict(zip(distinct, p[0].tolist(), strict=True))[s] for s in steps]
+
+
 def closed_loop(description: str, chooser: str, p_success: dict[str, float] | None, trials: int, samples: int,
-                seed: int, threshold: float = 0.5, max_steps: int = MAX_STEPS) -> dict:
+                seed: int, threshold: float = 0.5, max_steps: int = MAX_STEPS, verifier=None) -> dict:
     env = So101(seed=seed, max_steps=max_steps)
     policy = ModePolicy(env, seed=seed)
     rng = np.random.default_rng(seed)
@@ -79,6 +88,10 @@ def closed_loop(description: str, chooser: str, p_success: dict[str, float] | No
         if chooser == "verifier":
             p = [p_success[s] for s in steps]
             i = int(np.argmax(p)) if max(p) >= threshold else 0
+        elif chooser == "verifier_context":
+            p = judged_in_context(verifier, description, history, steps)
+            ok = [n for n, x in enumerate(p) if x >= threshold]
+            i = max(ok, key=lambda n: (PROGRESS[steps[n]], p[n])) if ok else 0
         else:
             i = pick(chooser, description, history, steps, rng)
         picked[f"{policy.candidates[i][0]}->{steps[i]}"] += 1
@@ -91,7 +104,7 @@ def closed_loop(description: str, chooser: str, p_success: dict[str, float] | No
             history.clear()
             offered.clear()
             states, _ = episode(env, policy, choose, see=False)
-            results.append(bool(DESCRIPTIONS[description](states)))
+            results.append(bool(SCORED[description](states)))
             episodes.append({"success": results[-1], "steps": list(history), "offered": list(offered)})
     finally:
         env.close()
@@ -109,7 +122,7 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--seed", type=int, default=1000, help="the closed loop's seeds, as examples.so101.run")
     p.add_argument("--choosers", nargs="+", default=list(CHOOSERS), choices=CHOOSERS)
-    p.add_argument("--descriptions", nargs="+", default=list(DESCRIPTIONS), choices=list(DESCRIPTIONS))
+    p.add_argument("--descriptions", nargs="+", default=list(SCORED)[:3], choices=list(SCORED))
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step budget")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -120,15 +133,16 @@ def main() -> None:
         verifier = CrossEncoder.load(args.cross_encoder)
         steps = list(NARRATIONS)
         judged = {d: dict(zip(steps, verifier.judge_many([(d, [NARRATIONS[s] for s in steps])])[0].tolist(),
-                              strict=True)) for d in DESCRIPTIONS}
+                              strict=True)) for d in args.descriptions}
     result = {"source": str(args.cross_encoder), "trials": args.trials, "samples": args.samples, "seed": args.seed,
               "max_steps": args.max_steps, "descriptions": {}}
     for d in args.descriptions:
         row = {c: closed_loop(d, c, None, args.trials, args.samples, args.seed, max_steps=args.max_steps)
                for c in args.choosers}
         if judged:
-            row["verifier"] = closed_loop(d, "verifier", judged[d], args.trials, args.samples, args.seed,
-                                          max_steps=args.max_steps)
+            for c in ("verifier", "verifier_context"):
+                row[c] = closed_loop(d, c, judged[d], args.trials, args.samples, args.seed, max_steps=args.max_steps,
+                                     verifier=verifier)
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)
     (RESULTS / f"so101_ceiling_{args.name}.json").write_text(json.dumps(result, indent=2))

@@ -13,6 +13,8 @@
     verifier_adapter/        the verifier LoRA (optional: the verifier may be the narrator, the bare
                              backbone, or an OpenAI-compatible endpoint)
     backbone/                optional: an HF model directory shipped inside the bundle (tiny test LMs)
+    progress.json            optional: how far each readout class brings the task (training/progress.py),
+                             for steering long tasks step by step
 
 Only safetensors and JSON are read; nothing is unpickled. A bundle whose files changed, went missing,
 or whose world model does not match the projector refuses to load, naming what is wrong."""
@@ -53,6 +55,7 @@ PROJECTOR_FILE = "projector.safetensors"
 ADAPTER_DIR = "adapter"
 VERIFIER_DIR = "verifier_adapter"
 BACKBONE_DIR = "backbone"
+PROGRESS_FILE = "progress.json"
 
 
 class BundleError(ValueError):
@@ -108,6 +111,7 @@ class Bundle:
     narrator: Narrator
     verifier: Verifier
     verifier_spec: VerifierSpec  # the manifest's, with the load-time override applied
+    progress: torch.Tensor | None = None  # [C] float32: each readout class's progress (progress.json), or None
 
     @property
     def bundle_id(self) -> str:
@@ -241,6 +245,18 @@ class Bundle:
         return _seal(tmp, manifest, out_dir)
 
     @staticmethod
+    def with_progress(src: Path, table: Mapping, out_dir: Path) -> Path:
+        """A copy of bundle `src` carrying `table` (training.progress.progress_table: one value per
+        readout class) as progress.json."""
+        src, out_dir = Path(src), Path(out_dir)
+        manifest = Bundle.read_manifest(src)
+        tmp = _scratch(out_dir)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST, PROGRESS_FILE))
+        (tmp / PROGRESS_FILE).write_text(json.dumps(dict(table), indent=2))
+        manifest["progress"] = PROGRESS_FILE
+        return _seal(tmp, manifest, out_dir)
+
+    @staticmethod
     def halved(src: Path, out_dir: Path) -> Path:
         """A copy of bundle `src` with every float32 tensor stored as float16: half the size on disk.
         Loading casts back to the model's dtype (float32 on a CPU), so only the storage rounding
@@ -329,7 +345,7 @@ class Bundle:
             if chosen.reads_backbone:
                 raise BundleError(f"verifier: cannot merge the narrator while the verifier is {spec.kind!r}")
             lm.merge()
-        return cls(path, manifest, world_model, lm, Narrator(lm), chosen, spec)
+        return cls(path, manifest, world_model, lm, Narrator(lm), chosen, spec, _progress(path, manifest, lm))
 
     @classmethod
     def load_for_serving(cls, path: str | Path, device: str | torch.device | None = None,
@@ -340,6 +356,27 @@ class Bundle:
         device = torch.device(device) if device is not None else default_device()
         return cls.load(path, device, lm_dtype=serving_dtype(settings.lm_dtype, device),
                         merge=None if settings.merge_narrator else False, cache=settings.cache, **kwargs)
+
+
+def _progress(path: Path, manifest: dict, lm: LatentLM) -> torch.Tensor | None:
+    """The bundle's progress table as [C] float32, checked against the readout it is for."""
+    name = manifest.get("progress")
+    if name is None:
+        return None
+    if name not in manifest["files"]:
+        raise BundleError(f"{path}: progress file {name} is not in the bundle")
+    try:
+        table = json.loads((path / name).read_text())
+        values = [float(v) for v in table["progress"]]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise BundleError(f"{path}: {name} is not a progress table ({e})") from None
+    if len(values) != lm.projector.n_classes or not all(0.0 <= v <= 1.0 for v in values):
+        raise BundleError(f"{path}: {name} holds {len(values)} progress values in [0, 1]; the readout has "
+                          f"{lm.projector.n_classes} classes")
+    trained = ((manifest.get("training") or {}).get("readout_probe") or {}).get("classes")
+    if trained is not None and table.get("classes") != trained:
+        raise BundleError(f"{path}: {name} is for other readout classes than the narrator's")
+    return torch.tensor(values, dtype=torch.float32)
 
 
 def tiny_backbone(out_dir: Path, seed: int = 0, hidden: int = 64, layers: int = 2) -> Path:

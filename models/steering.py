@@ -3,6 +3,12 @@ latent future with the world model, narrate it, choose the mode that fits the ta
 mode (abstain when none is judged acceptable). With a readout narrator, the choice weighs every
 outcome the readout foresees for a mode by how well the verifier judges it to fulfil the task.
 
+In an episode of several plans (a query's `history`: the narrations of the steps executed so far), each
+candidate is judged after that history (a verifier that reads histories: the cross-encoder), and with a
+bundle progress table (progress.json) the choice also weighs how far each candidate brings the task
+beyond where the episode stands: of the acceptable candidates, the one with the most expected progress
+wins, a step that fits but goes nowhere counting STALL_WEIGHT of a whole task.
+
 `steer` decides for one observation. `run_batch` computes a batch of steer, narrate and verify queries
 with one world-model rollout, one narration decode and one choose/judge pass, which is what the
 service's engine runs; `imagine` is the world-model stage on its own (imagine, then keep the states the
@@ -42,6 +48,8 @@ class Query:
     plans: np.ndarray | None = None
     narrations: Sequence[str] | None = None
     k: int | None = None
+    history: Sequence[str] | None = None  # steer in an episode: its executed steps' narrations (None: no episode)
+    reached: float = 0.0  # the progress the episode's last step reached
 
     def __post_init__(self):
         if self.kind not in QUERY_KINDS:
@@ -59,6 +67,7 @@ class Candidate:
     latents: np.ndarray  # [n_latents, D]: what the narrator read
     requirements: list[str] = field(default_factory=list)  # what the verifier checked, in the task's words
     violated: str | None = None  # the requirement judged violated (when not ok)
+    progress: float | None = None  # how far along the task its step leaves the episode (with a progress table)
 
 
 @dataclass
@@ -130,15 +139,23 @@ def _narrate(bundle: Bundle, latents: torch.Tensor, options: SteerOptions) -> li
     return out
 
 
-def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]], threshold: float) -> list[Checked]:
+STALL_WEIGHT = 0.05  # what a step that fits but makes no progress is worth, in whole tasks of progress
+
+
+def _check(verifier: Verifier, items: Sequence[tuple[str, list[str]]], threshold: float,
+           histories: Sequence[Sequence[str]] | None = None) -> list[Checked]:
     """A check item takes at most MAX_OPTIONS narrations; longer ones are split into several items of
-    one batched call and put back together."""
-    parts, sizes = [], []
-    for task, narrations in items:
+    one batched call and put back together. `histories`: per item, the episode's steps so far (read
+    by a verifier that reads histories, else not given to it)."""
+    parts, sizes, past = [], [], []
+    for n, (task, narrations) in enumerate(items):
         chunks = [narrations[s:s + MAX_OPTIONS] for s in range(0, len(narrations), MAX_OPTIONS)]
         parts += [(task, c) for c in chunks]
+        past += [histories[n] if histories is not None else ()] * len(chunks)
         sizes.append(len(chunks))
-    flat = verifier.check_many(parts, threshold) if parts else []
+    in_context = getattr(verifier, "reads_history", False) and any(past)
+    flat = (verifier.check_many(parts, threshold, past) if in_context else verifier.check_many(parts, threshold)
+            ) if parts else []
     out, offset = [], 0
     for size in sizes:
         done = flat[offset:offset + size]
@@ -153,16 +170,20 @@ _FULFILMENT_LOCK = threading.Lock()
 FULFILMENT_TASKS = 256  # tasks remembered per verifier: a robot repeats its task at every decision
 
 
-def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[str], outcomes: Sequence[str],
-                        threshold: float) -> dict[str, torch.Tensor]:
-    """{task: [C] p_success of each outcome narration under it}; a task judged before is remembered
-    (least recently used first out), so a repeated task costs no verifier work."""
+Judged = tuple[str, tuple[str, ...]]  # (task, the episode's steps so far)
+
+
+def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[Judged], outcomes: Sequence[str],
+                        threshold: float) -> dict[Judged, torch.Tensor]:
+    """{(task, history): [C] p_success of each outcome narration under the task, after the history}; one
+    judged before is remembered (least recently used first out), so a repeated task costs no verifier
+    work, and an episode's step costs one pass over the classes."""
     key = {t: (t, tuple(outcomes), threshold) for t in tasks}
     with _FULFILMENT_LOCK:
         memo = _FULFILMENT.setdefault(verifier, OrderedDict())
         found = {t: memo[key[t]] for t in tasks if key[t] in memo}
     todo = [t for t in dict.fromkeys(tasks) if t not in found]
-    judged = _check(verifier, [(t, list(outcomes)) for t in todo], threshold) if todo else []
+    judged = _check(verifier, [(t, list(outcomes)) for t, _ in todo], threshold, [h for _, h in todo]) if todo else []
     found.update((t, c.p_success.float()) for t, c in zip(todo, judged, strict=True))
     with _FULFILMENT_LOCK:
         for t, p in found.items():
@@ -173,12 +194,29 @@ def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[str], outcomes: Sequ
     return found
 
 
-def _expected_fulfilment(bundle: Bundle, latents: torch.Tensor, fulfils: torch.Tensor) -> torch.Tensor:
+def _posterior(bundle: Bundle, latents: torch.Tensor) -> torch.Tensor:
+    """[K, C] the readout's class posterior of each candidate (on the CPU)."""
+    projector = bundle.narrator.lm.projector  # on the LM's device; the latents and verdicts are on the CPU
+    return projector.class_posterior(latents.to(projector.classes.device)).cpu()
+
+
+def _expected_fulfilment(posterior: torch.Tensor, fulfils: torch.Tensor) -> torch.Tensor:
     """[K] each candidate's chance of fulfilling the task over the outcomes its readout foresees: the
     class posterior weighted by each class narration's p_success. The narration names the likeliest
     outcome only; a rim grasp narrated as a handle lift at 0.6 is a worse choice than one at 0.99."""
-    projector = bundle.narrator.lm.projector  # on the LM's device; the latents and verdicts are on the CPU
-    return projector.class_posterior(latents.to(projector.classes.device)).cpu() @ fulfils.cpu()
+    return posterior @ fulfils.cpu()
+
+
+def _progress_choice(posterior: torch.Tensor, fulfils: torch.Tensor, progress: torch.Tensor, reached: float,
+                     ok: Sequence[bool]) -> torch.Tensor:
+    """[K] choice probabilities in an episode: each candidate's expected progress past `reached` over the
+    outcomes it foresees that fit (a fitting stall counts STALL_WEIGHT), among the acceptable candidates
+    when there are any."""
+    gain = fulfils.cpu() * ((progress - reached).clamp(min=0) + STALL_WEIGHT)
+    value = posterior @ gain
+    if any(ok):
+        value = value * torch.tensor(ok, dtype=value.dtype)
+    return value / value.sum().clamp(min=1e-12)
 
 
 @torch.inference_mode()
@@ -222,16 +260,24 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     t0 = time.perf_counter()
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
+    history = {i: tuple(queries[i].history or ()) for i in judged}
     checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
-                                       options.abstain_threshold), strict=True)) if judged else {})
+                                       options.abstain_threshold, [history[i] for i in judged]), strict=True))
+               if judged else {})
     weigh = bool(steer) and options.weigh_outcomes and bundle.verifier.choice_from_judge
     outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
-    fulfils = _outcome_fulfilment(bundle.verifier, [queries[i].task for i in steer], outcomes,
+    fulfils = _outcome_fulfilment(bundle.verifier, [(queries[i].task, history[i]) for i in steer], outcomes,
                                   options.abstain_threshold) if outcomes else {}
     p_success = {i: c.p_success for i, c in checked.items()}
+    posterior = {i: _posterior(bundle, latents[i]) for i in steer} if fulfils else {}
+    # in an episode, with a progress table: the candidate that brings the task furthest
+    by_progress = {i for i in steer if queries[i].history is not None and bundle.progress is not None and fulfils}
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
-        scores = {i: choice_from_judgement(_expected_fulfilment(bundle, latents[i], fulfils[queries[i].task])
-                                           if fulfils else p_success[i]) for i in steer}
+        scores = {i: _progress_choice(posterior[i], fulfils[(queries[i].task, history[i])], bundle.progress,
+                                      queries[i].reached, (p_success[i] >= options.abstain_threshold).tolist())
+                  if i in by_progress else
+                  choice_from_judgement(_expected_fulfilment(posterior[i], fulfils[(queries[i].task, history[i])])
+                                        if fulfils else p_success[i]) for i in steer}
     else:
         items = [(queries[i].task, narrations[i]) for i in steer]
         calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
@@ -249,8 +295,9 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
         p, checks, violated = p_success[i].float().tolist(), list(checked[i].requirements), checked[i].violated
         if q.kind == "steer":
             score = scores[i].float().numpy()
+            progress = (posterior[i] @ bundle.progress).tolist() if i in by_progress else [None] * len(cands[i])
             candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), p[c],
-                                    p[c] >= threshold, latents[i][c].numpy(), checks, violated[c])
+                                    p[c] >= threshold, latents[i][c].numpy(), checks, violated[c], progress[c])
                           for c in range(len(cands[i]))]
             out.append(Decision(int(score.argmax()), candidates, not any(c.ok for c in candidates), threshold,
                                 stage[i]))
@@ -261,7 +308,10 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
 
 
 def steer(bundle: Bundle, observation: Observation, plans: np.ndarray, task: str, k: int = DEFAULT_K,
-          options: SteerOptions = DEFAULT_OPTIONS) -> Decision:
+          options: SteerOptions = DEFAULT_OPTIONS, history: Sequence[str] | None = None,
+          reached: float = 0.0) -> Decision:
     """Which of the policy's plans [N, T, A] (float32, the robot's units) fulfils `task` at this
-    observation: the decision over the K modes of the plans."""
-    return run_batch(bundle, [Query("steer", task, observation, np.asarray(plans, np.float32), k=k)], options)[0]
+    observation: the decision over the K modes of the plans; in an episode, after its steps `history`
+    whose last reached progress `reached`."""
+    return run_batch(bundle, [Query("steer", task, observation, np.asarray(plans, np.float32), k=k,
+                                    history=history, reached=reached)], options)[0]

@@ -25,8 +25,17 @@ def signature(key: bytes, task: str, bundle_id: str, steps: list[dict]) -> str:
     return hmac.new(key, payload.encode("utf-8"), hashlib.sha256).hexdigest()
 
 
+def context(episode: Episode | None) -> tuple[list[str] | None, float]:
+    """What the choice reads of an episode: its steps' narrations (None without an episode) and the
+    progress its last step reached (0 for a new episode, or a bundle without a progress table)."""
+    if episode is None:
+        return None, 0.0
+    last = episode.steps[-1].progress if episode.steps else None
+    return [s.narration for s in episode.steps], last or 0.0
+
+
 def steps_of(episode: Episode) -> list[dict]:
-    return [step.model_dump() for step in episode.steps]
+    return [step.model_dump(exclude_none=True) for step in episode.steps]
 
 
 def episode_errors(episode: Episode, task: str, bundle_id: str, settings: Settings) -> list[dict]:
@@ -67,5 +76,7 @@ def advance(episode: Episode, step: dict | None, task: str, bundle_id: str, sett
 def answered(episode: Episode, decision, task: str, bundle_id: str, settings: Settings) -> dict:
     """The episode a steer answer returns: the chosen candidate's narration appended, nothing when the
     decision abstained (the robot does not execute it)."""
-    step = None if decision.abstain else {"narration": decision.candidates[decision.chosen].narration}
+    chosen = decision.candidates[decision.chosen]
+    step = None if decision.abstain else {"narration": chosen.narration, **(
+        {"progress": round(chosen.progress, 4)} if chosen.progress is not None else {})}
     return advance(episode, step, task, bundle_id, settings)

@@ -9,6 +9,7 @@ import numpy as np
 
 from models.steering import Query, run_batch
 
+from .episode import context
 from .schemas import NarrateRequest, Observation, SteerRequest, VerifyRequest
 from .settings import Settings
 from .spec import ModelSpec
@@ -29,10 +30,11 @@ class Pipeline:
 
     def query(self, endpoint: str, req: Request) -> Query:
         obs = getattr(req, "observation", None)
+        history, reached = context(getattr(req, "episode", None))
         return Query(endpoint, getattr(req, "task", None),
                      None if obs is None else {"images": obs.images, "proprio": obs.proprio},
                      getattr(req, "plans", None), getattr(req, "narrations", None),
-                     (req.k or self.settings.default_k) if endpoint == "steer" else None)
+                     (req.k or self.settings.default_k) if endpoint == "steer" else None, history, reached)
 
     def run(self, requests: Sequence[tuple[str, Request]]) -> list:
         """[(endpoint, validated request)] -> one models.steering answer each (Decision, Narrated,

@@ -14,6 +14,8 @@ from .settings import Settings
 def _candidate(c: Candidate, flags: ReturnFlags) -> dict:
     doc = {"members": c.members, "narration": c.narration, "score": c.score, "p_success": c.p_success, "ok": c.ok,
            "requirements": c.requirements, "violated": c.violated}
+    if c.progress is not None:
+        doc["progress"] = c.progress
     if flags.plans:
         doc["plan"] = c.plan
     if flags.latents:

@@ -16,6 +16,7 @@ from pydantic import (
     Field,
     PlainValidator,
     StrictBool,
+    StrictFloat,
     StrictInt,
     StrictStr,
     ValidationError,
@@ -149,6 +150,9 @@ def _integral(v: Any) -> Any:
 class EpisodeStep(_Strict):
     narration: Annotated[StrictStr, AfterValidator(_utf8)] = Field(
         min_length=1, description="what the executed step does, as the answer that chose it narrated it")
+    progress: Annotated[StrictFloat, Field(ge=0.0, le=1.0)] | None = Field(
+        None, description="how far along the task the episode stood after this step (0 to 1), from the bundle's "
+                          "progress table; absent where the bundle has none")
 
 
 class Episode(_Strict):
@@ -242,6 +246,9 @@ class Candidate(BaseModel):
     ok: bool = Field(description="p_success >= abstain_threshold")
     requirements: list[str] = Field(description=REQUIREMENTS_DOC)
     violated: str | None = Field(description=VIOLATED_DOC)
+    progress: float | None = Field(None, description="in an episode, with a bundle progress table: how far along "
+                                   "the task this plan's step would leave the episode (0 to 1); the choice takes "
+                                   "the acceptable plan that advances it most")
     latents: Latents | None = None
 
 

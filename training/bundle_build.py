@@ -173,6 +173,20 @@ def _adapter_with_prompts(adapter: Path, manifest: dict, out: Path) -> Path:
     return out
 
 
+def add_progress(bundle_dir: Path, data: Path) -> dict | None:
+    """The bundle's progress table (training/progress.py) from its narrator's training episodes, written
+    into it; None where the labels say no episode succeeded or the narrator has no readout (the bundle
+    then steers every step without weighing progress)."""
+    from training.progress import progress_table
+
+    training = Bundle.read_manifest(bundle_dir).get("training") or {}
+    classes = (training.get("readout_probe") or {}).get("classes")
+    table = classes and progress_table(labelling.dataset_segments(data), classes, training["split"]["train"])
+    if table:
+        Bundle.with_progress(bundle_dir, table, bundle_dir)
+    return table or None
+
+
 def narration_accuracy(bundle_dir: Path, data: Path, max_episodes: int | None = None) -> dict:
     """Held-out narration accuracy of the bundle on its test episodes (as `forewarn eval narration`: the
     simulator's outcome categories for its tasks, the nearest labelled narration for any other data),
@@ -234,11 +248,12 @@ def build(o: BuildOptions) -> dict:
                                    "batch": o.narrator_batch, "seed": o.seed, "split_seed": o.split_seed,
                                    "patience": o.narrator_patience, "balance": o.balance, "out": str(o.out),
                                    "verifier": [str(lora), str(cross)]}, narrator)
+    progress = add_progress(o.out, data)
     accuracy = stages.run("narration accuracy", {"bundle": Bundle.read_manifest(o.out)["id"], "data": data_id},
                           lambda: narration_accuracy(o.out, data))
     manifest = Bundle.read_manifest(o.out)
     report = {"bundle": str(o.out), "bundle_id": f"{manifest['name']}@{manifest['id']}",
-              "world_model": wm, "narrator": narr, "narration_accuracy": accuracy,
+              "world_model": wm, "narrator": narr, "progress": progress, "narration_accuracy": accuracy,
               "verifier": manifest["verifier"], "sizes_mb": {"data": _size_mb(data), "bundle": _size_mb(o.out)},
               "stage_seconds": {k: v["seconds"] for k, v in stages.state.items()},
               "seconds": round(time.time() - t0, 1), "options": asdict(o)}

@@ -1,6 +1,8 @@
 """Narration labels for a dataset's episodes: (episode, start, end, narration) segments, optionally with
-a phase and a category, from a CSV or JSONL file or computed by a user's function; checked against the
-episodes and written as each demo's `segments` attribute (what training.vqa.windows reads).
+a phase, a category and whether the episode had met its task by the segment's end (`succeeded`, what
+the bundle's progress table is computed from: training/progress.py), from a CSV or JSONL file or
+computed by a user's function; checked against the episodes and written as each demo's `segments`
+attribute (what training.vqa.windows reads).
 
     episode,start,end,narration
     0,0,64,The robot grasps the mug by its handle and lifts it.
@@ -22,7 +24,7 @@ import h5py
 from training.data import DataFileError, Episode, load_episodes
 
 REQUIRED = ("episode", "start", "end", "narration")
-OPTIONAL = ("phase", "category")
+OPTIONAL = ("phase", "category", "succeeded")  # succeeded: the episode met its task by this segment's end
 
 
 def episode_name(value) -> str:

@@ -14,7 +14,8 @@ are the signal that depends on the task.
 `--requirement-items` adds, per step, items of tasks with two requirements (training.verifier_corpus.
 requirement_items: a behaviour that breaks either one fails, and one that fulfils A and breaks B is
 right under A alone). `--init DIR` fine-tunes a trained cross-encoder (a bundle's verifier_cross_encoder)
-instead of a fresh head:
+instead of a fresh head. `--context-items` adds, per step, steps of things moved in short plans judged
+after the episode's earlier steps (training.context_corpus), and validation then scores them too:
 
     forewarn train-task-verifier --out runs/req/ce_ft --init bundles/fork/verifier_cross_encoder \
         --steps 500 --minutes 30 --lr 2e-5 --requirement-items 12 --val-requirements --focus cup fork --focus-rate 0.5
@@ -42,12 +43,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from models.backbone import PRECISIONS, bf16_steps
+from models.verifiers.cross_encoder import CONTEXT_MAX_LENGTH, with_history
 from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
+from training.context_corpus import context_items
 from training.requirements_eval import evaluate as requirements_eval
 from training.requirements_eval import load_items, sim_candidates
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
-from training.verifier_corpus import contrast_groups, judge_items, requirement_items
+from training.verifier_corpus import JudgeItem, contrast_groups, judge_items, requirement_items
 
 OBJECTIVES = ("bce", "pairwise")
 
@@ -106,9 +109,10 @@ def _group_rows(groups):
     return tasks, narrs, [True, False, False, True] * len(groups)
 
 
-def step_loss(recipe, groups, judges, objective: str) -> tuple[torch.Tensor, torch.Tensor]:
+def step_loss(recipe, groups, judges, objective: str, in_context=()) -> tuple[torch.Tensor, torch.Tensor]:
     """(contrast loss, judge loss): BCE over every row, the ranking terms of each contrast group, and
-    the recipe's own term, if any."""
+    the recipe's own term, if any. Steps read with their history (`in_context`, judge items as well) go
+    through a forward pass of their own: padded with the short rows, they would triple its cost."""
     tasks, narrs, ok = _group_rows(groups)
     tasks, narrs, ok = (tasks + [j.task for j in judges], narrs + [j.narration for j in judges],
                         ok + [j.ok for j in judges])
@@ -122,6 +126,11 @@ def step_loss(recipe, groups, judges, objective: str) -> tuple[torch.Tensor, tor
         margins = torch.stack([s[:, 0] - s[:, 1], s[:, 3] - s[:, 2], s[:, 0] - s[:, 2], s[:, 3] - s[:, 1]], 1)
         contrast = contrast + F.softplus(-margins).mean()
     judge = bce[n:].mean() if judges else torch.zeros((), device=logits.device)
+    if in_context:
+        long, _ = recipe.forward([j.task for j in in_context], [j.narration for j in in_context], None)
+        ok = torch.tensor([j.ok for j in in_context], dtype=torch.float, device=long.device)
+        part = len(in_context) / (len(in_context) + len(judges))  # each judged row counts the same
+        judge = (1 - part) * judge + part * F.binary_cross_entropy_with_logits(long, ok)
     return contrast, judge
 
 
@@ -147,24 +156,34 @@ def validate(verifier, val: dict) -> dict:
         parts = [out["requirements_dev"], out["violations_dev"], out["sensitivity_dev"]]
     if focused:
         parts += [out["contrast_focus"], out["judge_focus"]]
+    if val.get("context_unseen"):  # steps in their episode, in unseen phrasings
+        items = val["context_unseen"]
+        p = verifier.judge_many([(c.task, [c.narration]) for c in items], [c.history for c in items])
+        out["context_unseen"] = round(sum((float(x[0]) >= 0.5) == c.ok for x, c in zip(p, items, strict=True))
+                                      / len(items), 4)
+        parts.append(out["context_unseen"])
     out["score"] = round(sum(parts) / len(parts), 4)
     return out
 
 
 @torch.inference_mode()
-def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600, requirements: bool = False) -> dict:
+def calibrate(recipe, directory: Path, seed: int, device: str, n: int = 600, requirements: bool = False,
+              context: bool = False) -> dict:
     """The failure monitor's threshold, chosen on training phrasings only (fresh judge items and
-    contrast groups of the `seen` split, and with `requirements` items of two requirements): the
-    log-odds cut with the best balanced accuracy, folded into the verifier, so that p_success >= 0.5
-    (the service's default threshold) is that cut."""
+    contrast groups of the `seen` split, with `requirements` items of two requirements, with `context`
+    steps after their episode's earlier ones): the log-odds cut with the best balanced accuracy, folded
+    into the verifier, so that p_success >= 0.5 (the service's default threshold) is that cut."""
     verifier = recipe.load(directory, device)
-    items = [(j.task, j.narration, j.ok) for j in judge_items("seen", n, f"calibrate-{seed}")]
+    items = [(j.task, j.narration, j.ok, ()) for j in judge_items("seen", n, f"calibrate-{seed}")]
     if requirements:
-        items += [(j.task, j.narration, j.ok) for j in requirement_items("seen", n // 2, f"calibrate-{seed}")]
-    items += [(t, x, o) for g in contrast_groups("seen", n // 4, f"calibrate-{seed}")
+        items += [(j.task, j.narration, j.ok, ()) for j in requirement_items("seen", n // 2, f"calibrate-{seed}")]
+    items += [(t, x, o, ()) for g in contrast_groups("seen", n // 4, f"calibrate-{seed}")
               for t, x, o in zip(*_group_rows([g]), strict=True)]
-    p = torch.cat(verifier.judge_many([(t, [x]) for t, x, _ in items])).clamp(1e-6, 1 - 1e-6)
-    logits, ok = p.logit(), torch.tensor([o for _, _, o in items])
+    if context:
+        items += [(c.task, c.narration, c.ok, c.history) for c in context_items("seen", n // 2, f"calibrate-{seed}")]
+    p = torch.cat(verifier.judge_many([(t, [x]) for t, x, _, _ in items], [h for *_, h in items]))
+    p = p.clamp(1e-6, 1 - 1e-6)
+    logits, ok = p.logit(), torch.tensor([o for _, _, o, _ in items])
     best = (-1.0, 0.0)
     for cut in torch.linspace(-6, 6, 241).tolist():
         accept = logits >= cut
@@ -181,7 +200,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
           val_every: int = 100, n_val: int = 96, checkpoint_minutes: float = 5.0, seed: int = 0,
           device: str = "cpu", focus: tuple[str, ...] = (), focus_rate: float = 0.0,
           precision: str = "auto", init: Path | None = None, requirement_per_step: int = 0,
-          val_requirements: bool = False, head_scale: float | None = None) -> dict:
+          val_requirements: bool = False, head_scale: float | None = None, context_per_step: int = 0) -> dict:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: {objective!r} is not one of {OBJECTIVES}")
     precision = "bf16" if bf16_steps(precision, device) else "fp32"  # bf16: a step 1.9x faster on one AMX core
@@ -189,6 +208,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     recipe = RECIPES[kind](device, bf16=precision == "bf16", init=init, head_scale=head_scale)
+    if context_per_step:  # a step read with its history is longer than one read alone
+        recipe.model.max_length = max(recipe.model.max_length, CONTEXT_MAX_LENGTH)
     trainable = Trainable(recipe.model)
     optimizer = torch.optim.AdamW(recipe.param_groups, lr=lr, weight_decay=0.01)
     settings = {"kind": kind, "steps": steps, "lr": lr, "groups_per_step": groups_per_step,
@@ -197,6 +218,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     if init is not None or requirement_per_step or val_requirements:  # (older runs' settings stay as they were)
         settings |= {"init": str(init) if init else None, "requirement_per_step": requirement_per_step,
                      "val_requirements": val_requirements, "head_scale": head_scale}
+    if context_per_step:
+        settings["context_per_step"] = context_per_step
     state = {"step": 0, "best": {"score": -1.0, "step": 0}, "history": [], "train_seconds": 0.0,
              "settings": settings}
     ckpt = out / "checkpoint"
@@ -215,11 +238,15 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     if focus and focus_rate:  # unseen phrasings about the focus things only
         val["contrast_focus"] = list(contrast_groups("unseen", n_val, seed + 1000, focus, 1.0))
         val["judge_focus"] = list(judge_items("unseen", n_val, seed + 1000, focus, 1.0))
+    if context_per_step:
+        val["context_unseen"] = list(context_items("unseen", 2 * n_val, seed + 1000))
     # the data stream continues where a resumed run stopped, without replaying its items
     rng_tag = f"{seed}-{state['step']}"
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
     judges = judge_items("train", 1 << 30, rng_tag, focus, focus_rate)
     requirements = requirement_items("train", 1 << 30, rng_tag, focus, focus_rate)
+    in_context = (JudgeItem(c.task, with_history(c.narration, c.history), c.ok, c.split, "context")
+                  for c in context_items("train", 1 << 30, rng_tag))
 
     stop_on_sigterm()
     bar = tqdm(total=steps, initial=state["step"], desc=kind, unit="step", dynamic_ncols=True)
@@ -241,7 +268,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
             with_judge = judge_per_step and step >= judge_from
             judged = list(itertools.islice(judges, judge_per_step)) if with_judge else []
             judged += list(itertools.islice(requirements, requirement_per_step))
-            lg, lj = step_loss(recipe, list(itertools.islice(groups, groups_per_step)), judged, objective)
+            lg, lj = step_loss(recipe, list(itertools.islice(groups, groups_per_step)), judged, objective,
+                               list(itertools.islice(in_context, context_per_step)))
             optimizer.zero_grad(set_to_none=True)
             (lg + lj).backward()
             torch.nn.utils.clip_grad_norm_([p for g in recipe.param_groups for p in g["params"]], 1.0)
@@ -271,7 +299,8 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     save_checkpoint(ckpt, trainable, optimizer, state)
     if (out / "verifier").is_dir() and "calibration" not in state:
         recipe.model.eval()
-        state["calibration"] = calibrate(recipe, out / "verifier", seed, device, requirements=requirement_per_step > 0)
+        state["calibration"] = calibrate(recipe, out / "verifier", seed, device, requirements=requirement_per_step > 0,
+                                         context=context_per_step > 0)
     report = {**state, "train_seconds": round(state["train_seconds"], 1)}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
@@ -290,6 +319,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "needs the task, which judge items' clumsy failures would otherwise drown)")
     p.add_argument("--requirement-items", type=int, default=0,
                    help="items per step from tasks of two requirements (training.verifier_corpus.requirement_items)")
+    p.add_argument("--context-items", type=int, default=0,
+                   help="items per step of a step judged after the episode's earlier steps (training.context_corpus)")
     p.add_argument("--init", type=Path, help="fine-tune this trained cross-encoder directory (e.g. a bundle's "
                    "verifier_cross_encoder) instead of a fresh head")
     p.add_argument("--head-lr-scale", type=float, help="the head's learning rate over --lr (default: 10 for a "
@@ -314,7 +345,7 @@ def run(args: argparse.Namespace) -> int:
                    args.judge_from, args.objective, args.val_every, seed=args.seed, device=args.device,
                    focus=tuple(args.focus), focus_rate=args.focus_rate, precision=args.precision, init=args.init,
                    requirement_per_step=args.requirement_items, val_requirements=args.val_requirements,
-                   head_scale=args.head_lr_scale)
+                   head_scale=args.head_lr_scale, context_per_step=args.context_items)
     print(f"{report['step']} steps; best {report['best']}; calibration {report.get('calibration')}; "
           f"wrote {args.out}/verifier (bundle it: forewarn bundle set-verifier --verifier {args.out}/verifier)")
     return 0

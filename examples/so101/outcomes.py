@@ -20,6 +20,15 @@ DESCRIPTIONS = {
     "lift the block high to clear an obstacle, then place it on the goal":
         lambda states: placed(states) and max(s.rise for s in states) > HIGH,
 }
+# two more of our own, scored as the low and the high one: whether a step fits them depends on what the
+# episode did before (after a high lift a low carry fits the second; nothing fits the first once the
+# block rose); held out of training like the three above (tests/lm/test_sensitivity.py)
+HISTORY_DESCRIPTIONS = dict(zip(("carry the block at table height and leave it on the goal",
+                                 "take the block up over a tall obstacle on its way to the goal"),
+                                list(DESCRIPTIONS.values())[1:], strict=True))
+SCORED = {**DESCRIPTIONS, **HISTORY_DESCRIPTIONS}
+# the carrying height each scored description asks for
+HEIGHT = dict(zip(SCORED, (None, "low", "high", "low", "high"), strict=True))
 # the steps that leave a description reachable: what a verifier should accept of one plan's narration
 ON_THE_WAY = frozenset({"approach", "lowered", "grasp", "lifting", "rising", "lift", "lift_high", "carry_low",
                         "set_down", "place_low", "place_mid", "place"})
@@ -114,14 +123,14 @@ def segment_label(states: list[SimState]) -> tuple[str, str]:
 
 
 def fits_in_context(description: str, history: list[str], step: str) -> bool:
-    """Whether the description is still reachable after the executed steps `history` and then `step`: what
-    STEP_FITS says of one step alone, except that once the block has been high, "lift high" needs nothing
-    more of the carry, and once it rose above LOW, "keep low" is out of reach."""
+    """Whether the description (one of SCORED) is still reachable after the executed steps `history` and
+    then `step`: what STEP_FITS says of one step alone, except that once the block has been high, "lift
+    high" needs nothing more of the carry, and once it rose above LOW, "keep low" is out of reach."""
     if step not in ON_THE_WAY:
         return False
     low, high = list(DESCRIPTIONS)[1:]
-    if description == low:
+    if HEIGHT[description] == "low":
         return not ROSE_ABOVE_LOW & {*history, step}
-    if description == high and "lift_high" in history:
-        return True
+    if HEIGHT[description] == "high":
+        return "lift_high" in history or step in STEP_FITS[high]
     return step in STEP_FITS[description]

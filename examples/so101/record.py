@@ -52,7 +52,8 @@ def record_episode(env: So101, policy: ModePolicy) -> tuple[dict, list[dict]]:
         observation = observations[-1]
         category, narration = segment_label(sim_states)
         segments.append({"start": len(actions) - HORIZON, "end": len(actions), "narration": narration,
-                         "category": category, "mode": mode})
+                         "category": category, "mode": mode,
+                         "succeeded": any(s.succeeded for s in sim_states)})
     return ({"images": {c: np.stack(v) for c, v in images.items()}, "state": np.stack(states),
              "action": np.stack(actions)}, segments)
 
@@ -156,7 +157,8 @@ def record(out: Path, episodes: int, seed: int = 0, image_size: int = 64, max_st
     finally:
         env.close()
     with (out / "labels.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["episode", "start", "end", "narration", "category", "mode"])
+        w = csv.DictWriter(f, fieldnames=["episode", "start", "end", "narration", "category", "mode",
+                                           "succeeded"])
         w.writeheader()
         w.writerows(rows)
     return {"out": str(out), "episodes": episodes, "frames": writer.frames, "segments": len(rows),

@@ -18,7 +18,7 @@ import time
 from forewarn_client import Client, SteeredPolicy
 
 from examples.so101.env import MAX_STEPS, SimState, So101
-from examples.so101.outcomes import DESCRIPTIONS, TRAINING_TASK
+from examples.so101.outcomes import SCORED, TRAINING_TASK
 from examples.so101.policy import ModePolicy
 
 
@@ -39,16 +39,18 @@ def episode(env: So101, policy: ModePolicy, choose, see: bool = True) -> tuple[l
 
 
 def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 16, seed: int = 1000,
-        image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0) -> dict:
+        image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0, episodes: bool = True) -> dict:
     """Success rate over `trials` episodes (seeds seed, seed + 1, ...: the same scenes for every
-    description and for the base policy); `server` None runs the base policy alone."""
-    if description not in DESCRIPTIONS:
-        raise ValueError(f"unknown description {description!r}; scored descriptions: {list(DESCRIPTIONS)}")
-    succeeded = DESCRIPTIONS[description]
+    description and for the base policy); `server` None runs the base policy alone. Without `episodes`
+    each chunk is steered on its own (no episode travels with the requests)."""
+    if description not in SCORED:
+        raise ValueError(f"unknown description {description!r}; scored descriptions: {list(SCORED)}")
+    succeeded = SCORED[description]
     env = So101(seed=seed, image_size=image_size, max_steps=max_steps)
     policy = ModePolicy(env, seed=seed)
     client = Client(server, timeout_s=timeout_s, retries=1) if server else None
-    steered = SteeredPolicy(lambda observation: policy.sample(samples), description, client) if client else None
+    steered = (SteeredPolicy(lambda observation: policy.sample(samples), description, client, episodes=episodes)
+               if client else None)
     results, modes, t0 = [], [], time.time()
     try:
         for trial in range(trials):
@@ -63,7 +65,8 @@ def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, 
         env.close()
         if client:
             client.close()
-    return {"description": description, "steered": bool(server), "trials": trials, "successes": sum(results),
+    return {"description": description, "steered": bool(server), "episodes": bool(server) and episodes,
+            "trials": trials, "successes": sum(results),
             "success_rate": sum(results) / trials, "decisions": dict(steered.counts) if steered else None,
             "modes": modes, "seconds": round(time.time() - t0, 1)}
 
@@ -72,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--server", help="the FOREWARN service's URL (leave out with --base)")
     p.add_argument("--base", action="store_true", help="the base policy alone")
-    p.add_argument("--description", default=TRAINING_TASK, choices=list(DESCRIPTIONS))
+    p.add_argument("--description", default=TRAINING_TASK, choices=list(SCORED))
+    p.add_argument("--per-chunk", action="store_true",
+                   help="steer each chunk on its own, without the episode (the chooser before episodes)")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--samples", type=int, default=16, help="plans the base policy samples per decision (with 8, a "
                    "mode a description needs is missing from about one decision in ten: bench.so101_ceiling)")
@@ -81,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.base == bool(args.server):
         p.error("give --server URL or --base")
-    result = run(None if args.base else args.server, args.description, args.trials, args.samples, args.seed)
+    result = run(None if args.base else args.server, args.description, args.trials, args.samples, args.seed,
+                 episodes=not args.per_chunk)
     print(json.dumps({k: v for k, v in result.items() if k != "modes"}))
     if args.out:
         with open(args.out, "w") as f:

@@ -16,7 +16,13 @@ scores instruction and narration as one text each; "sentences" splits the narrat
 (the default) reads as "sentences" what the instruction asks and fails a narration that holds a part it
 forbids ("stay clear of the rim"), naming that clause. One forward
 pass over the K candidates x R requirements (x sentences) gives both answers: judge (p_success each) and
-choose (the softmax of the log-odds)."""
+choose (the softmax of the log-odds).
+
+In an episode of several plans, a candidate step is read after the steps already executed
+(`histories`, per item): each of its sentences becomes `with_history(sentence, history)`, so whether a
+step fits depends on what came before ("lift it high, then place it": a low carry fits once the block
+has been high; "keep it low": nothing fits once it rose). A part the task forbids is read without the
+history: holding it fails whatever came before."""
 
 from __future__ import annotations
 
@@ -42,6 +48,8 @@ from models.verifiers import (
 )
 from models.verifiers.requirements import is_filler, read_polarity, sentences, split
 
+Histories = Sequence[Sequence[str]] | None  # per item, the narrations of the episode's earlier steps
+
 # how an instruction and a narration are read: both whole; the narration sentence by sentence; the
 # instruction clause by clause too; and by sentences with its polarity: what it asks, and each part it
 # forbids as a requirement no sentence may fulfil (requirements.read_polarity)
@@ -56,6 +64,15 @@ ENCODER_FILES = ("config.json", "model.safetensors", "tokenizer.json", "vocab.tx
 CONFIG_FILE = "cross_encoder.json"
 BUNDLE_DIR = "verifier_cross_encoder"  # where a bundle keeps it (spec option "dir")
 WEIGHTS_FILE = "cross_encoder.safetensors"
+CONTEXT_MAX_LENGTH = 256  # tokens of a step read with its history (a 9-step episode's distinct steps fit)
+
+
+def with_history(sentence: str, history: Sequence[str]) -> str:
+    """One sentence of a candidate step as the verifier reads it after the episode's earlier steps: the
+    step first, then each distinct earlier step once, the latest first, so that a history too long for
+    the encoder loses its oldest repeats, never the step (training and serving both read this text)."""
+    earlier = list(dict.fromkeys(h.strip() for h in reversed(history) if h.strip()))
+    return f"{sentence.strip()} Before this: {' '.join(earlier)}" if earlier else sentence.strip()
 
 
 def builtin_encoder_dir() -> Path:
@@ -75,6 +92,7 @@ class CrossEncoder(nn.Module, Verifier):
     kind = "cross_encoder"
     reads_backbone = False
     choice_from_judge = True
+    reads_history = True
 
     def __init__(self, encoder, tokenizer, max_length: int = 128, hashes: dict[str, str] | None = None,
                  requirements: str = READING):
@@ -191,8 +209,8 @@ class CrossEncoder(nn.Module, Verifier):
             self.train(was_training)
         return list(out[torch.tensor([distinct[pair] for pair in zip(tasks, narrations, strict=True)])].split(sizes))
 
-    def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True, last_unscored: bool = False
-                         ) -> list[tuple[tuple[str, ...], torch.Tensor]]:
+    def _per_requirement(self, items: Items, by_clause: bool, courtesy: bool = True, last_unscored: bool = False,
+                         histories: Histories = None) -> list[tuple[tuple[str, ...], torch.Tensor]]:
         """Per item (its requirements: the clauses, or the task whole; p [K, R] of each narration under
         each), in one pass; a narration's p under a requirement is its lowest sentence's unless read whole.
         `courtesy=False`: by clause, without the clauses that ask nothing ("Please", "Thanks!").
@@ -203,8 +221,8 @@ class CrossEncoder(nn.Module, Verifier):
                  for task, _ in items]
         scored_texts = [texts[:-1] if last_unscored and len(texts) > 1 else texts for _, texts in reads]
         pieces = [[self._pieces(n) for n in cands] for _, cands in items]
-        rows = [(text, [s for ss in each for s in ss]) for texts, each in zip(scored_texts, pieces, strict=True)
-                for text in texts]
+        rows = [(text, [with_history(s, h) for ss in each for s in ss])
+                for texts, each, h in zip(scored_texts, pieces, _each(histories, items), strict=True) for text in texts]
         scored, out, offset = self._scored(rows), [], 0
         for (names, _), texts, each in zip(reads, scored_texts, pieces, strict=True):
             per_text = [torch.stack([x.min() for x in row.split([len(ss) for ss in each])])
@@ -216,14 +234,16 @@ class CrossEncoder(nn.Module, Verifier):
     def _pieces(self, narration: str) -> list[str]:
         return sentences(narration) if self.requirements != "whole" else [narration]
 
-    def _sentence_scores(self, items: Items) -> list[tuple[list[list[str]], list[torch.Tensor]]]:
+    def _sentence_scores(self, items: Items, histories: Histories = None
+                         ) -> list[tuple[list[list[str]], list[torch.Tensor]]]:
         """Per item: its narrations' pieces (sentences, or the narration whole) and, per narration, p of each
-        piece under the task read whole (the rows, and so the numbers, of judge_many's pass)."""
+        piece, read after the item's history, under the task read whole (the rows, and so the numbers, of
+        judge_many's pass)."""
         for task, cands in items:
             check_options(task, cands)
         pieces = [[self._pieces(n) for n in cands] for _, cands in items]
-        scored = self._scored([(task.strip(), [x for xs in each for x in xs])
-                               for (task, _), each in zip(items, pieces, strict=True)])
+        scored = self._scored([(task.strip(), [with_history(x, h) for xs in each for x in xs])
+                               for (task, _), each, h in zip(items, pieces, _each(histories, items), strict=True)])
         return [(each, list(row.sigmoid().split([len(xs) for xs in each])))
                 for each, row in zip(pieces, scored, strict=True)]
 
@@ -249,15 +269,17 @@ class CrossEncoder(nn.Module, Verifier):
             return items
         return [(read_polarity(task).asked, cands) for task, cands in items]
 
-    def judge_many(self, items: Items) -> list[torch.Tensor]:
+    def judge_many(self, items: Items, histories: Histories = None) -> list[torch.Tensor]:
+        """`histories`: per item, the narrations of the steps executed before (None: none, for all)."""
         by_clause = self.requirements == "clauses"
-        judged = [p.min(-1).values for _, p in self._per_requirement(self._asked(items), by_clause)]
+        judged = [p.min(-1).values for _, p in self._per_requirement(self._asked(items), by_clause,
+                                                                     histories=histories)]
         if self.requirements != "polarity":
             return judged
         return [p if f is None else torch.minimum(p, f.min(-1).values)
                 for p, f in zip(judged, self._forbidden(items), strict=True)]
 
-    def check_many(self, items: Items, threshold: float = 0.5) -> list[Checked]:
+    def check_many(self, items: Items, threshold: float = 0.5, histories: Histories = None) -> list[Checked]:
         """Read with polarity: what the task asks is checked by sentences (below), and a narration that
         holds a part the task forbids fails on that clause, named. Read by clauses, the lowest clause
         decides and names itself. Read whole (or by sentences), the task decides, and the narrations it
@@ -266,7 +288,7 @@ class CrossEncoder(nn.Module, Verifier):
         they violate."""
         if self.requirements == "polarity":
             out = []
-            for (task, _), c, f in zip(items, self._check_asked(self._asked(items), threshold),
+            for (task, _), c, f in zip(items, self._check_asked(self._asked(items), threshold, histories),
                                        self._forbidden(items), strict=True):
                 if f is None:
                     out.append(c)
@@ -277,13 +299,13 @@ class CrossEncoder(nn.Module, Verifier):
                             for x, w, p, v in zip(worst, which, c.p_success, c.violated, strict=True)]
                 out.append(Checked(tuple(c.requirements) + tuple(names), torch.minimum(c.p_success, worst), violated))
             return out
-        return self._check_asked(items, threshold)
+        return self._check_asked(items, threshold, histories)
 
-    def _check_asked(self, items: Items, threshold: float) -> list[Checked]:
+    def _check_asked(self, items: Items, threshold: float, histories: Histories = None) -> list[Checked]:
         if self.requirements == "clauses":
             return [Checked(names, p.min(-1).values, _lowest(names, p, p.min(-1).values, threshold))
-                    for names, p in self._per_requirement(items, True)]
-        scored = self._sentence_scores(items)
+                    for names, p in self._per_requirement(items, True, histories=histories)]
+        scored = self._sentence_scores(items, histories)
         p_success = [torch.stack([x.min() for x in each]) for _, each in scored]
         failing = [[k for k, x in enumerate(p.tolist()) if x < threshold] if len(split(task).clauses) > 1 else []
                    for (task, _), p in zip(items, p_success, strict=True)]
@@ -295,7 +317,8 @@ class CrossEncoder(nn.Module, Verifier):
         failed = [[" ".join(x for x, q in zip(scored[n][0][k], scored[n][1][k].tolist(), strict=True) if q < threshold)
                    for k in failing[n]] for n in asked]
         second = self._per_requirement([(items[n][0], f) for n, f in zip(asked, failed, strict=True)], True,
-                                       courtesy=False, last_unscored=True)
+                                       courtesy=False, last_unscored=True,
+                                       histories=None if histories is None else [histories[n] for n in asked])
         by_clause = dict(zip(asked, second, strict=True))
         out = []
         for n, ((task, cands), p) in enumerate(zip(items, p_success, strict=True)):
@@ -307,9 +330,14 @@ class CrossEncoder(nn.Module, Verifier):
             out.append(Checked(split(task).clauses, p, [blamed.get(k) for k in range(len(cands))]))
         return out
 
-    def choose_many(self, items: Items, calibrate: str | None = None) -> list[torch.Tensor]:
+    def choose_many(self, items: Items, calibrate: str | None = None, histories: Histories = None
+                    ) -> list[torch.Tensor]:
         """No candidate list in one prompt, so no position bias: `calibrate` has nothing to do."""
-        return [choice_from_judgement(p) for p in self.judge_many(items)]
+        return [choice_from_judgement(p) for p in self.judge_many(items, histories)]
+
+
+def _each(histories: Histories, items: Items) -> list[Sequence[str]]:
+    return list(histories) if histories is not None else [()] * len(items)
 
 
 def _requirements(task: str, courtesy: bool = True) -> tuple[tuple[str, ...], tuple[str, ...]]:

@@ -39,11 +39,12 @@ class InProcess:
         from service.responses import body
         from service.schemas import Episode, ReturnFlags
 
-        decision = steer(self.bundle, observation, plans, task, k, self.options)
+        sent = None if episode is None else Episode.model_validate(episode)
+        history, reached = episodes.context(sent)
+        decision = steer(self.bundle, observation, plans, task, k, self.options, history, reached)
         reply = {**body(decision, ReturnFlags()), "timings_ms": decision.stage_ms, "bundle": self.expects.bundle_id}
-        if episode is not None:
-            reply["episode"] = episodes.answered(Episode.model_validate(episode), decision, task,
-                                                 self.expects.bundle_id, self.settings)
+        if sent is not None:
+            reply["episode"] = episodes.answered(sent, decision, task, self.expects.bundle_id, self.settings)
         return reply
 
     async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float,

@@ -184,6 +184,18 @@ def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_b
     torch.testing.assert_close(half.lm.project(latents), full.lm.project(latents), atol=2e-2, rtol=1e-2)
 
 
+def test_a_progress_table_that_does_not_fit_the_readout_is_refused_naming_it(tiny_bundle, tmp_path):
+    """The tiny bundle's projector has no readout: a table of three classes is for another narrator, and
+    a value outside [0, 1] is no progress; a table of its (zero) classes loads."""
+    empty = Bundle.with_progress(tiny_bundle, {"classes": [], "progress": []}, tmp_path / "empty")
+    assert Bundle.load(empty, device="cpu").progress.numel() == 0
+    assert Bundle.load(tiny_bundle, device="cpu").progress is None
+    for table in ({"classes": ["a", "b", "c"], "progress": [0.0, 0.5, 1.0]}, {"classes": [], "progress": [1.5]}):
+        wrong = Bundle.with_progress(tiny_bundle, table, tmp_path / "wrong")
+        with pytest.raises(BundleError, match="progress.json"):
+            Bundle.load(wrong, device="cpu")
+
+
 def test_adapter_configs_name_the_backbone_not_a_local_path(tiny_bundle):
     for adapter in ("adapter", "verifier_adapter"):
         cfg = json.loads((tiny_bundle / adapter / "adapter_config.json").read_text())

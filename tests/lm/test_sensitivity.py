@@ -27,10 +27,10 @@ def held_out_specs() -> set[str]:
 
 def held_out_descriptions() -> set[str]:
     """What no training corpus may write: the sensitivity pairs, the held-out spec descriptions and the
-    SO-101 example's descriptions (its closed loop is scored on all three)."""
-    from examples.so101.outcomes import DESCRIPTIONS
+    SO-101 example's descriptions (its closed loop is scored on all five)."""
+    from examples.so101.outcomes import SCORED
 
-    return {d for p in load_pairs() for d in (p.first, p.second)} | held_out_specs() | set(DESCRIPTIONS)
+    return {d for p in load_pairs() for d in (p.first, p.second)} | held_out_specs() | set(SCORED)
 
 
 def test_no_held_out_description_contains_a_clause_the_corpus_can_write():
@@ -53,11 +53,20 @@ def test_no_held_out_description_is_a_corpus_task():
     descriptions = {d.lower().rstrip(".") for d in held_out_descriptions()}
     rng = __import__("random").Random(0)
     for split in ("train", "unseen"):
-        for thing in ("cup", "fork"):
+        for thing in ("cup", "fork", "block"):
             tasks = {sample_task(rng, split, THINGS[thing]).description.lower().rstrip(".") for _ in range(3000)}
             assert not descriptions & tasks
     goals = {g.text.format(o=o, t="bowl").lower() for g in GOALS_PICK + GOALS_PLACE for o in ("cup", "mug", "fork")}
     assert not descriptions & goals
+
+
+def test_no_held_out_description_is_a_task_of_the_step_history_corpus():
+    from training.context_corpus import context_items
+
+    descriptions = {d.lower().rstrip(".") for d in held_out_descriptions()}
+    tasks = {c.task.lower().rstrip(".") for split in ("train", "seen") for c in context_items(split, 3000, 0)}
+    assert len(tasks) > 500
+    assert not descriptions & tasks
 
 
 def test_enough_held_out_pairs_with_an_explicit_and_an_indirect_class_per_object():

@@ -44,6 +44,16 @@ def _unpack(ctx, response):
     return json.loads(codec.encode_json(codec.decode_msgpack(response.content)))
 
 
+def _progress_or_none(value) -> bool:
+    return value is None or (isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value <= 1)
+
+
+def as_read(step: dict) -> dict:
+    """A step as the server reads and signs it: a progress as a float, none left out."""
+    return {"narration": step["narration"], **({"progress": float(step["progress"])}
+                                               if step.get("progress") is not None else {})}
+
+
 def signed(body):
     """`body` with its episode signed, where the steps are well-formed and the signature is a hex digest
     or missing, so that schema-valid steer requests stay acceptable while every other field is fuzzed;
@@ -52,14 +62,16 @@ def signed(body):
     task = body.get("task") if isinstance(body, dict) else None
     if not (isinstance(episode, dict) and isinstance(task, str) and isinstance(episode.get("steps"), list)
             and episode["steps"] and set(episode) <= {"steps", "signature"}
-            and all(isinstance(s, dict) and set(s) == {"narration"} and isinstance(s["narration"], str)
+            and all(isinstance(s, dict) and "narration" in s and set(s) <= {"narration", "progress"}
+                    and isinstance(s["narration"], str) and _progress_or_none(s.get("progress"))
                     for s in episode["steps"])):
         return body
     given = episode.get("signature")
     if given is not None and not (isinstance(given, str) and HEX_SIGNATURE.match(given)):
         return body
     try:
-        signature_ = signature(EPISODE_KEY.encode(), task, os.environ[BUNDLE_ID_VARIABLE], episode["steps"])
+        signature_ = signature(EPISODE_KEY.encode(), task, os.environ[BUNDLE_ID_VARIABLE], [as_read(s) for s in
+                                                                                        episode["steps"]])
     except (UnicodeEncodeError, ValueError):  # lone surrogates: the server refuses them before the signature
         return body
     return {**body, "episode": {**episode, "signature": signature_}}

@@ -83,6 +83,20 @@ def test_an_altered_episode_is_refused_at_its_signature(server, make, rng):
                                     ["body", "episode", "signature"])
 
 
+def test_a_step_progress_is_signed_with_its_narration(server, make, rng):
+    """The progress a step reached is part of what the signature covers: raising it is forging."""
+    from service.episode import signature
+
+    bundle = codec.decode_msgpack(steer(server.url, make.steer(rng)).content)["bundle"]
+    steps = [{"narration": "The jaws close around the middle of the block.", "progress": 0.5}]
+    signed = {"steps": steps, "signature": signature(KEY.encode(), TASK, bundle, steps)}
+    answer = codec.decode_msgpack(steer(server.url, make.steer(rng, episode=signed)).content)
+    assert answer["episode"]["steps"][0] == steps[0]
+    raised = {**signed, "steps": [{**steps[0], "progress": 0.9}]}
+    assert "does not match" in refused_at(steer(server.url, make.steer(rng, episode=raised)),
+                                          ["body", "episode", "signature"])
+
+
 def test_an_episode_of_another_task_is_refused(server, make, rng):
     episode = first_episode(server, make, rng)
     r = steer(server.url, make.steer(rng, task="pick up the cup by the rim", episode=episode))
@@ -94,6 +108,8 @@ def test_an_episode_of_another_task_is_refused(server, make, rng):
     ({"steps": [{"narration": 3}]}, ["body", "episode", "steps", 0, "narration"]),
     ({"steps": [{"narration": "  "}], "signature": "0" * 64}, ["body", "episode", "steps", 0, "narration"]),
     ({"steps": [], "signature": "not hex"}, ["body", "episode", "signature"]),
+    ({"steps": [{"narration": "x", "progress": 1.5}], "signature": "0" * 64}, ["body", "episode", "steps", 0,
+                                                                                "progress"]),
     ({"steps": [], "state": {}}, ["body", "episode", "state"]),
     ({"steps": [{"narration": "x"}] * 4, "signature": "0" * 64}, ["body", "episode", "steps"]),  # over 3
     ([], ["body", "episode"]),

@@ -63,3 +63,22 @@ def test_a_verifier_that_chooses_by_judging_is_run_once_and_its_choice_kept(bund
     np.testing.assert_allclose([c.p_success for c in decision.candidates],
                                judging.verifier.judge(body["task"], narrations).numpy(), rtol=1e-5, atol=1e-6)
     assert decision.chosen == int(np.argmax([c.score for c in decision.candidates]))
+
+
+def test_in_an_episode_the_step_that_advances_the_task_beats_a_fitting_stall():
+    """Two candidates both fit (class p 0.99 and 0.9); the first foresees a class where the episode
+    already stands, the second one further along: the second is chosen. A candidate that is not
+    acceptable is never chosen over an acceptable one, however far it would go."""
+    import torch
+
+    from models.steering import _progress_choice
+
+    posterior = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    fits = torch.tensor([0.99, 0.9, 0.2])
+    progress = torch.tensor([0.4, 0.7, 1.0])
+    score = _progress_choice(posterior, fits, progress, reached=0.4, ok=[True, True, False])
+    assert int(score.argmax()) == 1
+    assert float(score[2]) == 0.0
+    assert abs(float(score.sum()) - 1.0) < 1e-6
+    nothing_fits = _progress_choice(posterior, fits, progress, reached=0.4, ok=[False, False, False])
+    assert int(nothing_fits.argmax()) == 1  # still ranked (the decision abstains, naming the best)
