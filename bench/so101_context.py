@@ -5,8 +5,10 @@ For every step of every test episode the step is imagined from the observation a
 service imagines a candidate), narrated, and judged under each scored description after the narrations
 the service gave the episode's earlier steps (`verdict`: the candidate's check, as `ok` in /steer;
 `expected`: the class posterior weighed by each class's in-context verdict, what the choice reads).
-The truth is examples.so101.outcomes.fits_in_context over the simulator's step labels. `oracle` rows
-judge the true narrations after the true history: the verifier's own share of the errors. Progress:
+The truth is examples.so101.outcomes.fits_in_context over the simulator's step labels. `observed`
+judges the same narration after the earlier steps narrated from posterior latents (their recorded
+frames: what a history of observed steps would give, where the service's history is of imagined ones);
+`oracle` judges the true narrations after the true history: the verifier's own share of the errors. Progress:
 the bundle's table under the step's class posterior against PROGRESS of the true label, as a Spearman
 rank correlation over each episode's steps (episodes whose true progress varies).
 
@@ -48,6 +50,8 @@ def evaluate(bundle: Bundle, data: Path, threshold: float = DEFAULT_OPTIONS.abst
     ws = windows(episodes)
     latents = window_latents(bundle.world_model, ws)
     texts = [t for i in range(0, len(ws), 16) for t in bundle.narrator.narrate(latents[i:i + 16])]
+    seen = window_latents(bundle.world_model, ws, oracle=True)
+    observed = [t for i in range(0, len(ws), 16) for t in bundle.narrator.narrate(seen[i:i + 16])]
     posterior = _posterior(bundle, latents)
     outcomes = bundle.narrator.outcome_narrations(DEFAULT_OPTIONS.narration_tokens)
     by_episode = defaultdict(list)
@@ -63,11 +67,14 @@ def evaluate(bundle: Bundle, data: Path, threshold: float = DEFAULT_OPTIONS.abst
             for d in SCORED:
                 truth = fits_in_context(d, true_history, ws[n].category)
                 said = float(verifier.check_many([(d, [texts[n]])], threshold, [history])[0].p_success[0])
+                after_seen = float(verifier.check_many([(d, [texts[n]])], threshold,
+                                                       [[observed[m] for m in idx[:j]]])[0].p_success[0])
                 fits = verifier.check_many([(d, list(outcomes))], threshold, [history])[0].p_success.float()
                 expected = float(posterior[n] @ fits)
                 oracle = float(verifier.check_many([(d, [NARRATIONS[ws[n].category]])], threshold,
                                                    [[NARRATIONS[c] for c in true_history]])[0].p_success[0])
                 right[d]["verdict"] += (said >= threshold) == truth
+                right[d]["observed"] += (after_seen >= threshold) == truth
                 right[d]["expected"] += (expected >= threshold) == truth
                 right[d]["oracle"] += (oracle >= threshold) == truth
                 right[d]["fits"] += truth
@@ -76,7 +83,7 @@ def evaluate(bundle: Bundle, data: Path, threshold: float = DEFAULT_OPTIONS.abst
     result = {"bundle": bundle.bundle_id, "episodes": len(by_episode), "steps": steps, "threshold": threshold,
               "agreement": agreement,
               "agreement_mean": {k: round(float(np.mean([a[k] for a in agreement.values()])), 3)
-                                 for k in ("verdict", "expected", "oracle")}}
+                                 for k in ("verdict", "observed", "expected", "oracle")}}
     if bundle.progress is not None:
         predicted = (posterior @ bundle.progress).tolist()
         rhos = [spearman([predicted[n] for n in idx], [PROGRESS[ws[n].category] for n in idx])
@@ -90,12 +97,13 @@ def evaluate(bundle: Bundle, data: Path, threshold: float = DEFAULT_OPTIONS.abst
 def markdown(result: dict) -> str:
     rows = [f"### In-context verdicts on {result['episodes']} held-out episodes ({result['steps']} steps), "
             f"`{result['bundle']}`", "",
-            "| description | steps that fit (truth) | verdict (narration) | expected (class posterior) | "
-            "oracle (true narrations) |", "|---|---|---|---|---|"]
+            "| description | steps that fit (truth) | verdict (narration) | verdict, observed history | "
+            "expected (class posterior) | oracle (true narrations) |", "|---|---|---|---|---|---|"]
     for d, a in result["agreement"].items():
-        rows.append(f"| {d} | {a['fits']:.3f} | {a['verdict']:.3f} | {a['expected']:.3f} | {a['oracle']:.3f} |")
+        rows.append(f"| {d} | {a['fits']:.3f} | {a['verdict']:.3f} | {a['observed']:.3f} | {a['expected']:.3f} | "
+                    f"{a['oracle']:.3f} |")
     m = result["agreement_mean"]
-    rows.append(f"| mean | | {m['verdict']:.3f} | {m['expected']:.3f} | {m['oracle']:.3f} |")
+    rows.append(f"| mean | | {m['verdict']:.3f} | {m['observed']:.3f} | {m['expected']:.3f} | {m['oracle']:.3f} |")
     if "progress" in result:
         p = result["progress"]
         rows += ["", f"Progress against the true progress, Spearman over each of {p['episodes']} episodes: median "

@@ -1,4 +1,4 @@
-"""Dataset writer: robomimic-style HDF5 (the contract in notes/common.md) of demonstrations followed by
+"""Dataset writer: robomimic-style HDF5 (the layout training/data.py reads) of demonstrations followed by
 base-policy rollouts. Worker processes (spawn, one llvmpipe thread each) simulate chunks of episodes
 and write them to shard files; the parent copies the shards in episode order into the final file, so
 the result depends only on the seed, never on the number of workers."""

@@ -210,6 +210,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     recipe = RECIPES[kind](device, bf16=precision == "bf16", init=init, head_scale=head_scale)
     if context_per_step:  # a step read with its history is longer than one read alone
         recipe.model.max_length = max(recipe.model.max_length, CONTEXT_MAX_LENGTH)
+        recipe.model.reads_history = True
     trainable = Trainable(recipe.model)
     optimizer = torch.optim.AdamW(recipe.param_groups, lr=lr, weight_decay=0.01)
     settings = {"kind": kind, "steps": steps, "lr": lr, "groups_per_step": groups_per_step,

@@ -92,7 +92,7 @@ class CrossEncoder(nn.Module, Verifier):
     kind = "cross_encoder"
     reads_backbone = False
     choice_from_judge = True
-    reads_history = True
+    reads_history = False  # set by load() for a verifier trained on steps after their history
 
     def __init__(self, encoder, tokenizer, max_length: int = 128, hashes: dict[str, str] | None = None,
                  requirements: str = READING):
@@ -147,6 +147,8 @@ class CrossEncoder(nn.Module, Verifier):
             raise ValueError(f"{directory / WEIGHTS_FILE}: holds other tensors than a {cfg['encoder']} "
                              f"cross-encoder ({len(set(state) ^ expected)} names differ)")
         model.load_state_dict(state, strict=False)
+        # a verifier never trained on histories reads each step alone: a history would be text it never saw
+        model.reads_history = bool(cfg.get("reads_history", False))
         return model.to(device).eval()
 
     def trained_state(self) -> dict[str, torch.Tensor]:
@@ -160,7 +162,8 @@ class CrossEncoder(nn.Module, Verifier):
                   str(directory / WEIGHTS_FILE))
         (directory / CONFIG_FILE).write_text(json.dumps(
             {"kind": self.kind, "encoder": ENCODER_NAME, "encoder_package": ENCODER_PACKAGE,
-             "encoder_sha256": self.hashes, "max_length": self.max_length, **(extra or {})}, indent=2))
+             "encoder_sha256": self.hashes, "max_length": self.max_length,
+             **({"reads_history": True} if self.reads_history else {}), **(extra or {})}, indent=2))
 
     @property
     def device(self) -> torch.device:

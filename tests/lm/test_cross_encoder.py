@@ -4,6 +4,7 @@ encoder's files differ from the ones it was trained on."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -231,3 +232,26 @@ def test_train_task_verifier_init_starts_from_the_trained_weights(trained_dir):
     assert not any(p.requires_grad for p in recipe.model.encoder.embeddings.parameters())
     assert [g["scale"] for g in recipe.param_groups] == [1.0, 1.0]
     assert [g["scale"] for g in CrossEncoderRecipe("cpu").param_groups] == [1.0, 10.0]
+
+
+def test_a_step_is_read_after_its_history_and_without_one_exactly_as_alone(trained_dir, tmp_path):
+    """An empty history reads the step as before; a history changes what is scored; and only a verifier
+    saved as trained on histories says it reads them (the shipped ones read each step alone, so the
+    service gives them no history)."""
+    from models.verifiers.cross_encoder import with_history
+
+    out, model = trained_dir
+    items = [(TASK, CANDS)]
+    torch.testing.assert_close(model.judge_many(items, [[]]), model.judge_many(items))
+    after = model.judge_many(items, [["The gripper moves away from the cup."]])
+    assert not torch.equal(after[0], model.judge_many(items)[0])
+    with torch.inference_mode():
+        torch.testing.assert_close(after[0], model.logits([TASK] * 2, [with_history(c, ["The gripper moves away from "
+                                                                                  "the cup."]) for c in CANDS]
+                                                          ).sigmoid())
+    assert not CrossEncoder.load(out).reads_history
+    model.reads_history = True
+    model.save(tmp_path / "context")
+    model.reads_history = False
+    assert CrossEncoder.load(tmp_path / "context").reads_history
+    assert not CrossEncoder.load(Path(__file__).parents[2] / "bundles/cup" / BUNDLE_DIR).reads_history
