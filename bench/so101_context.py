@@ -119,7 +119,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    with torch.inference_mode():
+    with torch.no_grad():  # not inference_mode: the LM's prefix cache tracks its weights' versions
         result = evaluate(Bundle.load(args.bundle, "cpu"), args.data)
     out = RESULTS / f"so101_context_{args.name}"
     out.with_suffix(".json").write_text(json.dumps(result, indent=2))

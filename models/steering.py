@@ -237,41 +237,53 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
         elif q.plans is not None:
             cands[i] = q.plans
     imagined = [i for i in range(n) if cands[i] is not None]
+    steer = [i for i in range(n) if queries[i].kind == "steer"]
+    weigh = bool(steer) and options.weigh_outcomes and bundle.verifier.choice_from_judge
+    outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
+    # in an episode, with a progress table, a candidate is read from its readout alone: narrated by its
+    # likeliest outcome class (nothing decoded), judged by the posterior over the classes' verdicts after
+    # the history, and the one that brings the task furthest is chosen
+    by_progress = {i for i in steer if queries[i].history is not None and bundle.progress is not None and outcomes}
 
     latents: list[torch.Tensor | None] = [None] * n
     narrations: list[list[str] | None] = [None] * n
+    posterior: dict[int, torch.Tensor] = {}
     if imagined:
         t0 = time.perf_counter()
         futures = imagine(bundle.world_model, [queries[i].observation for i in imagined], [cands[i] for i in imagined],
                           bundle.lm.n_latents, options.chunk)
         t_wm = _ms(t0)
         t0 = time.perf_counter()
-        flat = _narrate(bundle, torch.cat(futures), options)
+        decoded = [i for i in imagined if i not in by_progress]
+        flat = _narrate(bundle, torch.cat([futures[imagined.index(i)] for i in decoded]), options) if decoded else []
         t_narrate = _ms(t0)
         offset = 0
         for i, lat in zip(imagined, futures, strict=True):
             latents[i] = lat
-            narrations[i], offset = flat[offset:offset + len(lat)], offset + len(lat)
+            if i in by_progress:
+                posterior[i] = _posterior(bundle, lat)
+                narrations[i] = [outcomes[c] for c in posterior[i].argmax(-1).tolist()]
+            else:
+                narrations[i], offset = flat[offset:offset + len(lat)], offset + len(lat)
             stage[i]["world_model"], stage[i]["narrate"] = t_wm, t_narrate
     for i, q in enumerate(queries):
         if q.kind == "verify" and q.narrations is not None:
             narrations[i] = list(q.narrations)
 
     t0 = time.perf_counter()
-    steer = [i for i in range(n) if queries[i].kind == "steer"]
     judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
     history = {i: tuple(queries[i].history or ()) for i in judged}
     checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
                                        options.abstain_threshold, [history[i] for i in judged]), strict=True))
                if judged else {})
-    weigh = bool(steer) and options.weigh_outcomes and bundle.verifier.choice_from_judge
-    outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
     fulfils = _outcome_fulfilment(bundle.verifier, [(queries[i].task, history[i]) for i in steer], outcomes,
                                   options.abstain_threshold) if outcomes else {}
     p_success = {i: c.p_success for i, c in checked.items()}
-    posterior = {i: _posterior(bundle, latents[i]) for i in steer} if fulfils else {}
-    # in an episode, with a progress table: the candidate that brings the task furthest
-    by_progress = {i for i in steer if queries[i].history is not None and bundle.progress is not None and fulfils}
+    for i in steer:
+        if fulfils and i not in posterior:
+            posterior[i] = _posterior(bundle, latents[i])
+        if i in by_progress:  # the readout's chance of fulfilling the task after the history
+            p_success[i] = _expected_fulfilment(posterior[i], fulfils[(queries[i].task, history[i])])
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
         scores = {i: _progress_choice(posterior[i], fulfils[(queries[i].task, history[i])], bundle.progress,
                                       queries[i].reached, (p_success[i] >= options.abstain_threshold).tolist())
@@ -296,6 +308,8 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
         if q.kind == "steer":
             score = scores[i].float().numpy()
             progress = (posterior[i] @ bundle.progress).tolist() if i in by_progress else [None] * len(cands[i])
+            if i in by_progress:  # judged by the readout: a failing candidate names what its likeliest outcome breaks
+                violated = [(v or q.task.strip()) if x < threshold else None for x, v in zip(p, violated, strict=True)]
             candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), p[c],
                                     p[c] >= threshold, latents[i][c].numpy(), checks, violated[c], progress[c])
                           for c in range(len(cands[i]))]

@@ -246,7 +246,7 @@ def train(out: Path, kind: str = "cross_encoder", steps: int = 3000, minutes: fl
     groups = contrast_groups("train", 1 << 30, rng_tag, focus, focus_rate)
     judges = judge_items("train", 1 << 30, rng_tag, focus, focus_rate)
     requirements = requirement_items("train", 1 << 30, rng_tag, focus, focus_rate)
-    in_context = (JudgeItem(c.task, with_history(c.narration, c.history), c.ok, c.split, "context")
+    in_context = (JudgeItem(with_history(c.task, c.history), c.narration, c.ok, c.split, "context")
                   for c in context_items("train", 1 << 30, rng_tag))
 
     stop_on_sigterm()

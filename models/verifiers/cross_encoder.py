@@ -19,8 +19,8 @@ pass over the K candidates x R requirements (x sentences) gives both answers: ju
 choose (the softmax of the log-odds).
 
 In an episode of several plans, a candidate step is read after the steps already executed
-(`histories`, per item): each of its sentences becomes `with_history(sentence, history)`, so whether a
-step fits depends on what came before ("lift it high, then place it": a low carry fits once the block
+(`histories`, per item): the task becomes `with_history(task, history)`, so whether a step fits
+depends on what came before ("lift it high, then place it": a low carry fits once the block
 has been high; "keep it low": nothing fits once it rose). A part the task forbids is read without the
 history: holding it fails whatever came before."""
 
@@ -67,12 +67,13 @@ WEIGHTS_FILE = "cross_encoder.safetensors"
 CONTEXT_MAX_LENGTH = 256  # tokens of a step read with its history (a 9-step episode's distinct steps fit)
 
 
-def with_history(sentence: str, history: Sequence[str]) -> str:
-    """One sentence of a candidate step as the verifier reads it after the episode's earlier steps: the
-    step first, then each distinct earlier step once, the latest first, so that a history too long for
-    the encoder loses its oldest repeats, never the step (training and serving both read this text)."""
+def with_history(task: str, history: Sequence[str]) -> str:
+    """The task as the verifier reads it for a step after the episode's earlier steps: the task, then
+    each distinct earlier step once, the latest first. The history joins the task's side of the pair, so
+    the candidate step's own side is read as it is alone, and a history too long for the encoder loses
+    its oldest steps, never the task (training and serving both read this text)."""
     earlier = list(dict.fromkeys(h.strip() for h in reversed(history) if h.strip()))
-    return f"{sentence.strip()} Before this: {' '.join(earlier)}" if earlier else sentence.strip()
+    return f"{task.strip()} Before this step: {' '.join(earlier)}" if earlier else task.strip()
 
 
 def builtin_encoder_dir() -> Path:
@@ -224,7 +225,7 @@ class CrossEncoder(nn.Module, Verifier):
                  for task, _ in items]
         scored_texts = [texts[:-1] if last_unscored and len(texts) > 1 else texts for _, texts in reads]
         pieces = [[self._pieces(n) for n in cands] for _, cands in items]
-        rows = [(text, [with_history(s, h) for ss in each for s in ss])
+        rows = [(with_history(text, h), [s for ss in each for s in ss])
                 for texts, each, h in zip(scored_texts, pieces, _each(histories, items), strict=True) for text in texts]
         scored, out, offset = self._scored(rows), [], 0
         for (names, _), texts, each in zip(reads, scored_texts, pieces, strict=True):
@@ -245,7 +246,7 @@ class CrossEncoder(nn.Module, Verifier):
         for task, cands in items:
             check_options(task, cands)
         pieces = [[self._pieces(n) for n in cands] for _, cands in items]
-        scored = self._scored([(task.strip(), [with_history(x, h) for xs in each for x in xs])
+        scored = self._scored([(with_history(task, h), [x for xs in each for x in xs])
                                for (task, _), each, h in zip(items, pieces, _each(histories, items), strict=True)])
         return [(each, list(row.sigmoid().split([len(xs) for xs in each])))
                 for each, row in zip(pieces, scored, strict=True)]

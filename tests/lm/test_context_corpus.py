@@ -56,7 +56,7 @@ def test_items_come_in_pairs_that_only_the_history_tells_apart():
     assert 0.25 < sum(i.ok for i in items) / len(items) < 0.75
 
 
-def test_a_step_is_read_first_and_the_history_latest_first_each_step_once():
-    assert with_history("It places the block.", []) == "It places the block."
-    text = with_history("It places the block.", ["A.", "B.", "A.", "C."])
-    assert text == "It places the block. Before this: C. A. B."
+def test_the_history_joins_the_task_latest_first_each_step_once():
+    assert with_history("Place the block. ", []) == "Place the block."
+    text = with_history("Place the block.", ["A.", "B.", "A.", "C."])
+    assert text == "Place the block. Before this step: C. A. B."

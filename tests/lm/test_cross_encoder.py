@@ -246,9 +246,8 @@ def test_a_step_is_read_after_its_history_and_without_one_exactly_as_alone(train
     after = model.judge_many(items, [["The gripper moves away from the cup."]])
     assert not torch.equal(after[0], model.judge_many(items)[0])
     with torch.inference_mode():
-        torch.testing.assert_close(after[0], model.logits([TASK] * 2, [with_history(c, ["The gripper moves away from "
-                                                                                  "the cup."]) for c in CANDS]
-                                                          ).sigmoid())
+        torch.testing.assert_close(after[0], model.logits([with_history(TASK, ["The gripper moves away from the cup."])]
+                                                          * 2, CANDS).sigmoid())
     assert not CrossEncoder.load(out).reads_history
     model.reads_history = True
     model.save(tmp_path / "context")
