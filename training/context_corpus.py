@@ -7,9 +7,10 @@ away, pushing it, a drop) that send it back. Whether the next step fits is a rul
 episode, exact like every label of the corpus:
 
 - the step itself must be on the way to the goal (a misstep fails, whatever came before; an earlier
-  misstep does not: it can be recovered from);
+  misstep does not: it can be recovered from, and it breaks no requirement, as a drop breaks no
+  carrying height);
 - a requirement that holds for the whole episode ("carry it close to the table", "don't touch the
-  edge") fails for every next step once an earlier step broke it;
+  edge") fails for every next step once an earlier step on the way broke it;
 - a requirement an earlier step fulfils ("lift it well above the table before moving it") is done:
   after the block has been high, any step on the way fits, a low carry to the goal too.
 
@@ -63,7 +64,7 @@ def fits_after(task: Task, history: list[Outcome], step: Outcome) -> bool:
         rules = constraint_rule(kind, part)
         if _done(kind, history):
             continue
-        judged = [step] if kind in ACHIEVED else [*history, step]
+        judged = [step] if kind in ACHIEVED else [*(h for h in history if task.goal_reached(h)), step]
         if not all(rules.get(o.phase) is None or rules[o.phase](o, task.thing) for o in judged):
             return False
     return True

@@ -38,7 +38,7 @@ def episode(env: So101, policy: ModePolicy, choose, see: bool = True) -> tuple[l
     return states, chosen
 
 
-def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 16, seed: int = 1000,
+def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 32, seed: int = 1000,
         image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0, episodes: bool = True) -> dict:
     """Success rate over `trials` episodes (seeds seed, seed + 1, ...: the same scenes for every
     description and for the base policy); `server` None runs the base policy alone. Without `episodes`
@@ -79,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-chunk", action="store_true",
                    help="steer each chunk on its own, without the episode (the chooser before episodes)")
     p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--samples", type=int, default=16, help="plans the base policy samples per decision (with 8, a "
-                   "mode a description needs is missing from about one decision in ten: bench.so101_ceiling)")
+    p.add_argument("--samples", type=int, default=32, help="plans the base policy samples per decision (with 16, "
+                   "the step a description needs is missing from some decisions: bench.so101_ceiling)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--out", help="write the result as JSON here")
     args = p.parse_args(argv)

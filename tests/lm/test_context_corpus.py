@@ -36,9 +36,11 @@ def test_once_the_block_rose_nothing_fits_keep_it_low():
 
 
 def test_an_earlier_misstep_does_not_decide_but_the_step_itself_does():
-    plain = task()
+    plain, low = task(), task(("carry_low", None))
     assert fits_after(plain, [AWAY, AWAY], GRASP)
     assert not fits_after(plain, [GRASP], AWAY)
+    dropped = Outcome("dropped_carry", "carry", dropped=True)
+    assert fits_after(low, [GRASP, dropped, GRASP], LOW)  # a drop sets no carrying height
 
 
 def test_a_part_touched_earlier_that_the_task_forbids_stays_broken():
