@@ -12,7 +12,7 @@ frames: what a history of observed steps would give, where the service's history
 the bundle's table under the step's class posterior against PROGRESS of the true label, as a Spearman
 rank correlation over each episode's steps (episodes whose true progress varies).
 
-    python -m bench.so101_context --bundle bundles/so101 --data runs/so101_bundle/data.hdf5 --name so101
+    python -m bench.so101_context --bundle bundles/so101 --data runs/so101/data.hdf5 --name so101
 """
 
 from __future__ import annotations

@@ -75,4 +75,4 @@ def test_a_tasks_outcome_judgements_are_remembered_not_recomputed(cup_bundle, cu
     steer(cup_bundle, cup_env.observe(), plans, "Lift the mug by its rim.", k=3)
     assert len(judged) == 3  # a new task: candidates, then its outcome narrations once
     memo = steering._FULFILMENT[cup_bundle.verifier]
-    assert {k[0] for k in memo} >= {task, "Lift the mug by its rim."}
+    assert {k[0] for k in memo} >= {(task, ()), ("Lift the mug by its rim.", ())}  # (task, no history)
