@@ -42,7 +42,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from forewarn_client import Client, ServerError, TransportError, codec
+from forewarn_client import Client, ServerError, TransportError
+from forewarn_wire import codec
 
 from bench.harness import REPO, ServerProcess, multimodal_request
 

@@ -116,7 +116,7 @@ def gather_times(urls: list[str], connections: int, frame: bytes, samples: int, 
 
 
 def parallel(samples: int, repeats: int, layouts: list[tuple[int, int]], sleep_ms: float) -> list[dict]:
-    from forewarn_client import codec
+    from forewarn_wire import codec
 
     from sim.env import TabletopEnv
     from sim.openpi_policy import robot_observation

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from forewarn_client import codec
+from forewarn_wire import codec
 
 from .episode import episode_errors
 from .errors import error_item, field_problem

@@ -32,9 +32,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import zenoh
-from forewarn_client import codec
-from forewarn_client.client import read_result_attachment, result_attachment
-from forewarn_client.client import zenoh_config as session_config
+from forewarn_wire import codec
+from forewarn_wire.zenoh_session import read_result_attachment, result_attachment
+from forewarn_wire.zenoh_session import zenoh_config as session_config
 
 from . import gates
 from .engine import Engine, Job

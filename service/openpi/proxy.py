@@ -25,7 +25,8 @@ import traceback
 
 import numpy as np
 import websockets
-from forewarn_client import ServerError, TransportError, codec
+from forewarn_client import ServerError, TransportError
+from forewarn_wire import codec
 from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.frames import CloseCode
 

@@ -11,7 +11,7 @@ import logging
 from dataclasses import dataclass, field
 
 import websockets
-from forewarn_client import codec
+from forewarn_wire import codec
 from websockets.asyncio.client import ClientConnection, connect
 
 log = logging.getLogger("forewarn.openpi.upstream")

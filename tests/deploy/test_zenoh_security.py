@@ -148,7 +148,8 @@ def test_the_service_session_serves_tls_only_from_forewarn_zenoh_config(tmp_path
     name get nothing."""
     import zenoh
     from forewarn_client import Client
-    from forewarn_client.client import TransportError, zenoh_config
+    from forewarn_client.client import TransportError
+    from forewarn_wire.zenoh_session import zenoh_config
 
     certs = make_certificates(tmp_path, ["service", "robot-01", "intruder"])
     config = tmp_path / "service-tls.json5"

@@ -11,7 +11,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from forewarn_client import codec
+from forewarn_wire import codec
 
 JSON, MSGPACK = codec.JSON, codec.MSGPACK
 PLANS = ["body", "plans"]

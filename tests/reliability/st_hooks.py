@@ -9,7 +9,7 @@ import os
 import re
 
 import schemathesis
-from forewarn_client import codec
+from forewarn_wire import codec
 
 from service.episode import signature
 

@@ -1,4 +1,4 @@
-"""A bounded hypothesis fuzz run of the wire codec (forewarn_client.codec) and of the whole request
+"""A bounded hypothesis fuzz run of the wire codec (forewarn_wire.codec) and of the whole request
 parser behind it: values round-trip through msgpack and JSON; arbitrary or mutated bytes either decode
 or raise CodecError, and through service.spec.parse_request they end as a Problem (a 4xx), never as
 any other exception (which the service would answer with a 500)."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
-from forewarn_client import codec
+from forewarn_wire import codec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp

@@ -8,7 +8,7 @@ import json
 import httpx
 import pytest
 import zenoh
-from forewarn_client import codec
+from forewarn_wire import codec
 
 from tests.reliability.conftest import AUTH
 from tests.reliability.corpus import CASES

@@ -188,7 +188,7 @@ def test_a_stalled_client_is_cut_off_by_the_read_timeout(server, name, payload, 
 
 
 def test_stalled_clients_do_not_hold_up_others(server, bodies):
-    from forewarn_client import codec
+    from forewarn_wire import codec
 
     sockets = [stalled(server, HEAD + b"{") for _ in range(24)] + [stalled(server, b"GET /he") for _ in range(24)]
     try:

@@ -22,7 +22,7 @@ import pytest
 import requests
 import schemathesis
 import yaml
-from forewarn_client import codec
+from forewarn_wire import codec
 from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 from schemathesis.checks import (

@@ -13,7 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 import zenoh
-from forewarn_client import Client, codec
+from forewarn_client import Client
+from forewarn_wire import codec
 
 from bench.harness import ServerProcess, free_port
 from tests.reliability.conftest import API_KEY, AUTH, REPO

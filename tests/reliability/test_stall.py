@@ -14,8 +14,9 @@ from contextlib import contextmanager
 
 import httpx
 import pytest
-from forewarn_client import Client, codec
-from forewarn_client.client import read_result_attachment
+from forewarn_client import Client
+from forewarn_wire import codec
+from forewarn_wire.zenoh_session import read_result_attachment
 
 from bench.load import request_bodies
 from tests.reliability.conftest import zenoh_session

@@ -8,8 +8,9 @@ import threading
 import time
 
 import pytest
-from forewarn_client import Client, ServerError, TransportError, codec
+from forewarn_client import Client, ServerError, TransportError
 from forewarn_client.cli import main as cli_main
+from forewarn_wire import codec
 
 
 def test_client_methods_over_http(server, rng, make, bundle):
@@ -114,7 +115,7 @@ def hung_replica(free_port):
     """A zenoh peer that poses as replica "hung-1": a liveliness token and a steer queryable that never
     replies (what a client sees of a replica that is alive but stuck)."""
     import zenoh
-    from forewarn_client.client import zenoh_config
+    from forewarn_wire.zenoh_session import zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = zenoh.open(zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False))
@@ -146,7 +147,7 @@ def test_a_second_result_for_one_request_is_dropped_and_counted(free_port):
     """Two replicas answering one pub/sub request (a stand-in beside a late owner): the robot's callback
     runs once per request id; the second answer is counted in counters["duplicates"]."""
     import zenoh
-    from forewarn_client.client import result_attachment, zenoh_config
+    from forewarn_wire.zenoh_session import result_attachment, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     publisher = zenoh.open(zenoh_config(mode="peer", listen=[endpoint], multicast_scouting=False))

@@ -9,8 +9,8 @@ import json
 import msgpack
 import numpy as np
 import pytest
-from forewarn_client import codec
-from forewarn_client.codec import CodecError
+from forewarn_wire import codec
+from forewarn_wire.codec import CodecError
 
 
 # openpi's msgpack_numpy, as published (openpi/src/openpi_client/msgpack_numpy.py): the reference

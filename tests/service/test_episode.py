@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import httpx
 import pytest
-from forewarn_client import Client, SteeredPolicy, codec
+from forewarn_client import Client, SteeredPolicy
+from forewarn_wire import codec
 
 from bench.harness import ServerProcess, free_port
 

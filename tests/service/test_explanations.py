@@ -9,7 +9,8 @@ from pathlib import Path
 
 import httpx
 import pytest
-from forewarn_client import Client, codec
+from forewarn_client import Client
+from forewarn_wire import codec
 
 from bench.harness import free_port
 from models.bundle import make_tiny_bundle

@@ -8,7 +8,7 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from forewarn_client import codec
+from forewarn_wire import codec
 
 ENCODINGS = ["application/json", "application/msgpack"]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from forewarn_client import codec
+from forewarn_wire import codec
 
 from bench.harness import wait_ready
 

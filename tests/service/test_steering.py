@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import httpx
 import numpy as np
-from forewarn_client import codec
+from forewarn_wire import codec
 
 from models.steering import Decision, Query, run_batch, steer
 

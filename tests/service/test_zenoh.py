@@ -12,8 +12,9 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from forewarn_client import Client, ServerError, codec
-from forewarn_client.client import read_result_attachment, zenoh_config
+from forewarn_client import Client, ServerError
+from forewarn_wire import codec
+from forewarn_wire.zenoh_session import read_result_attachment, zenoh_config
 
 from service.app import create_app
 from service.zenoh_bridge import ZenohBridge

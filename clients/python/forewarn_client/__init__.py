@@ -1,7 +1,8 @@
 """forewarn-client: the thin robot client of the FOREWARN steering service (HTTP and zenoh; no torch)."""
 
+from forewarn_wire.codec import CodecError, decode_msgpack, encode_msgpack, read_request_file, write_request_file
+
 from .client import Client, ServerError, TransportError
-from .codec import CodecError, decode_msgpack, encode_msgpack, read_request_file, write_request_file
 from .steered import SteeredPolicy
 
 __all__ = ["Client", "ServerError", "TransportError", "CodecError", "encode_msgpack", "decode_msgpack",

@@ -23,8 +23,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from forewarn_wire import codec
 
-from . import codec
 from .client import Client, ServerError, TransportError
 
 

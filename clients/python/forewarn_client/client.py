@@ -14,29 +14,13 @@ from typing import Any, Protocol
 
 import httpx
 import numpy as np
-
-from . import codec
+from forewarn_wire import codec
+from forewarn_wire.zenoh_session import read_result_attachment, zenoh_config
 
 RETRYABLE = (429, 503)
 NO_PUBSUB = "pub/sub needs a zenoh client (Client.zenoh(...))"
 DEADLINE_GRACE_S = 0.5  # an attempt waits this long past the request's deadline for the server's own 504
 SEEN_RESULTS = 4096  # request ids a result subscriber remembers, to drop a second result for one request
-
-
-def zenoh_config(config_file: str | Path | None = None, *, mode: str | None = None,
-                 listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
-                 multicast_scouting: bool | None = None):
-    """A zenoh session configuration: the JSON5 file (TLS, mutual TLS, access control, ...) or zenoh's
-    defaults, then each argument that is given (not None; endpoint lists: not empty) overrides its key."""
-    import zenoh
-
-    cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    for key, value in (("mode", mode), ("listen/endpoints", list(listen or []) or None),
-                       ("connect/endpoints", list(connect or []) or None),
-                       ("scouting/multicast/enabled", multicast_scouting)):
-        if value is not None:
-            cfg.insert_json5(key, json.dumps(value))
-    return cfg
 
 
 class ServerError(Exception):
@@ -61,19 +45,6 @@ def _retry_after(value: str | None) -> float | None:
         return max(0.0, float(value)) if value is not None else None
     except ValueError:
         return None
-
-
-def result_attachment(request_id: str, server_id: str) -> bytes:
-    """What the service attaches to each pub/sub result: which request it answers, and who answered."""
-    return json.dumps({"request_id": request_id, "server_id": server_id}).encode()
-
-
-def read_result_attachment(attachment) -> dict:
-    try:
-        doc = json.loads(attachment.to_bytes()) if attachment is not None else {}
-    except (ValueError, UnicodeDecodeError):
-        return {}
-    return doc if isinstance(doc, dict) else {}
 
 
 def _result_tag(attachment) -> str | None:
