@@ -24,9 +24,10 @@ import torch
 
 from bench.verifier_ablation import record, write_table
 from models.verifiers import VerifierError
+from training.corpus.items import choice_items, contrast_groups, judge_items, paper_choice_items
+from training.corpus.tasks import PAPER_TASKS
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
-from training.verifier_corpus import PAPER_TASKS, choice_items, contrast_groups, judge_items, paper_choice_items
 
 RESULTS = Path(__file__).parent / "results"
 PAPER = ("cup_serve", "cup_oily_handle", "fork_sanitation", "fork_contact")

@@ -1,7 +1,7 @@
 """Steps judged in their episode: the corpus items that teach the verifier to read a candidate step after
 the steps already executed (models.verifiers.cross_encoder.with_history).
 
-A thing moved in short plans (training.verifier_corpus: block, sponge, toy car) goes through an episode
+A thing moved in short plans (training.corpus.vocabulary: block, sponge, toy car) goes through an episode
 of steps: reach until a grasp, carry at some height, place on a spot, with missteps on the way (moving
 away, pushing it, a drop) that send it back. Whether the next step fits is a rule over the whole
 episode, exact like every label of the corpus:
@@ -24,18 +24,11 @@ import random
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from training.verifier_corpus import (
-    THINGS,
-    Outcome,
-    Task,
-    Thing,
-    carry_outcomes,
-    constraint_rule,
-    narrate,
-    place_outcomes,
-    reach_outcomes,
-    sample_task,
-)
+from training.corpus.constraints import constraint_rule
+from training.corpus.narrations import narrate
+from training.corpus.outcomes import Outcome, carry_outcomes, place_outcomes, reach_outcomes
+from training.corpus.tasks import Task, sample_task
+from training.corpus.vocabulary import THINGS, Thing
 
 ACHIEVED = frozenset({"carry_high"})  # requirements one earlier step fulfils for the rest of the episode
 STEP_THINGS = tuple(name for name, thing in THINGS.items() if thing.steps)

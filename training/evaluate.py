@@ -52,7 +52,8 @@ def judge_report(verifier: LocalVerifier, items: Sequence, batch: int = 16) -> d
 
 
 def paper_reports(verifier: LocalVerifier, n: int, seed: int, calibrate: str = "cyclic", method: str = "mcq") -> dict:
-    from training.verifier_corpus import PAPER_TASKS, paper_choice_items
+    from training.corpus.items import paper_choice_items
+    from training.corpus.tasks import PAPER_TASKS
 
     return {name: choice_report(verifier, paper_choice_items(name, n, seed), calibrate, method=method)
             for name in PAPER_TASKS}
@@ -67,8 +68,8 @@ def sim_choice_items(data: Path, n: int, seed: int, k_range: tuple[int, int] = (
     import random
 
     from sim.spec import shipped_specs
+    from training.corpus.items import ChoiceItem
     from training.data import dataset_info, load_episodes
-    from training.verifier_corpus import ChoiceItem
 
     task = (dataset_info(data).get("env_args") or {}).get("task", "")
     segments = [(ep.name, seg) for ep in load_episodes(data) for seg in ep.segments]
@@ -113,7 +114,7 @@ def _load_verifier(args) -> LocalVerifier:
 
 
 def run_choice(args) -> dict:
-    from training.verifier_corpus import choice_items, judge_items
+    from training.corpus.items import choice_items, judge_items
 
     verifier = _load_verifier(args)
     out = {}

@@ -2,7 +2,7 @@
 
     forewarn train-task-verifier --out runs/cross_encoder --steps 1500 --minutes 75 --judge-from 700
 
-Each step mixes two kinds of corpus items. Contrast groups (training.verifier_corpus.contrast_groups):
+Each step mixes two kinds of corpus items. Contrast groups (training.corpus.items.contrast_groups):
 two tasks about one object and two goal-reaching behaviours, each fulfilling one task and violating
 the other, so only the task tells them apart; with `--objective pairwise` every group also adds four
 ranking terms (under each task its behaviour above the other; each behaviour above itself under the
@@ -11,7 +11,7 @@ for the failure monitor; `--judge-from` holds them back until the contrast is le
 trained on judge items alone learns that clumsy failures fail and little else: the contrast groups
 are the signal that depends on the task.
 
-`--requirement-items` adds, per step, items of tasks with two requirements (training.verifier_corpus.
+`--requirement-items` adds, per step, items of tasks with two requirements (training.corpus.items.
 requirement_items: a behaviour that breaks either one fails, and one that fulfils A and breaks B is
 right under A alone). `--init DIR` fine-tunes a trained cross-encoder (a bundle's verifier_cross_encoder)
 instead of a fresh head. `--context-items` adds, per step, steps of things moved in short plans judged
@@ -46,11 +46,11 @@ from models.backbone import PRECISIONS, bf16_steps
 from models.verifiers.cross_encoder import CONTEXT_MAX_LENGTH, with_history
 from training.checkpoint import Trainable, load_checkpoint, save_checkpoint, stop_on_sigterm
 from training.context_corpus import context_items
+from training.corpus.items import JudgeItem, contrast_groups, judge_items, requirement_items
 from training.requirements_eval import evaluate as requirements_eval
 from training.requirements_eval import load_items, sim_candidates
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs
-from training.verifier_corpus import JudgeItem, contrast_groups, judge_items, requirement_items
 
 OBJECTIVES = ("bce", "pairwise")
 
@@ -319,7 +319,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="step from which judge items join (before it: contrast groups only, the signal that "
                         "needs the task, which judge items' clumsy failures would otherwise drown)")
     p.add_argument("--requirement-items", type=int, default=0,
-                   help="items per step from tasks of two requirements (training.verifier_corpus.requirement_items)")
+                   help="items per step from tasks of two requirements (training.corpus.items.requirement_items)")
     p.add_argument("--context-items", type=int, default=0,
                    help="items per step of a step judged after the episode's earlier steps (training.context_corpus)")
     p.add_argument("--init", type=Path, help="fine-tune this trained cross-encoder directory (e.g. a bundle's "

@@ -23,9 +23,9 @@ from models.backbone import DEFAULT_BACKBONE, load_backbone
 from models.lm_runtime import LatentLM, LoraSettings
 from models.verifiers import VerifierSpec
 from models.verifiers.local import META_FILE, LocalVerifier
+from training.corpus.items import choice_items, judge_items
 from training.evaluate import choice_report, judge_report
 from training.losses import choice_loss, judge_loss
-from training.verifier_corpus import choice_items, judge_items
 
 
 def _batches(seed: int, choice_per_batch: int, judge_per_batch: int):

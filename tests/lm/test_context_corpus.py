@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from models.verifiers.cross_encoder import with_history
 from training.context_corpus import context_items, fits_after
-from training.verifier_corpus import THINGS, Outcome, Task
+from training.corpus.outcomes import Outcome
+from training.corpus.tasks import Task
+from training.corpus.vocabulary import THINGS
 
 BLOCK = THINGS["block"]
 HIGH = Outcome("carry", "carry", lifted=True, height="high")

@@ -12,6 +12,9 @@ import pytest
 import torch
 
 from models.verifiers.requirements import split
+from training.corpus.items import contrast_groups, judge_items, requirement_items
+from training.corpus.tasks import GOALS_PICK, GOALS_PLACE, sample_task, written_clauses
+from training.corpus.vocabulary import THINGS
 from training.requirements_eval import (
     KINDS,
     VIEWS,
@@ -22,16 +25,6 @@ from training.requirements_eval import (
     verdict,
 )
 from training.sensitivity import load_pairs
-from training.verifier_corpus import (
-    GOALS_PICK,
-    GOALS_PLACE,
-    THINGS,
-    contrast_groups,
-    judge_items,
-    requirement_items,
-    sample_task,
-    written_clauses,
-)
 
 REPO = Path(__file__).resolve().parents[2]
 

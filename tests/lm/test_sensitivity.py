@@ -7,9 +7,10 @@ from pathlib import Path
 
 import torch
 
+from training.corpus.tasks import GOALS_PICK, GOALS_PLACE, sample_task, written_clauses
+from training.corpus.vocabulary import THINGS
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
-from training.verifier_corpus import GOALS_PICK, GOALS_PLACE, THINGS, sample_task, written_clauses
 
 SPECS = Path(__file__).resolve().parents[2] / "sim" / "specs"
 
@@ -19,7 +20,7 @@ def held_out_specs() -> set[str]:
     tasks by design)."""
     import json
 
-    from training.verifier_corpus import PAPER_TASKS
+    from training.corpus.tasks import PAPER_TASKS
 
     paper = {t[0] for t in PAPER_TASKS.values()}
     return {json.loads(f.read_text())["description"] for f in SPECS.glob("*.json")} - paper
@@ -119,7 +120,7 @@ def test_the_narrators_own_words_are_grouped_by_the_outcome_they_name(tmp_path):
 
     repo = Path(__file__).resolve().parents[2]
     data = tmp_path / "cup.hdf5"
-    subprocess.run([sys.executable, "-m", "service.cli", "sim", "generate", "--task", "cup", "--episodes", "40",
+    subprocess.run([sys.executable, "-m", "cli.main", "sim", "generate", "--task", "cup", "--episodes", "40",
                     "--seed", "3", "--workers", "1", "--quiet", "--out", str(data)], cwd=repo, check=True,
                    capture_output=True)
     bundle = Bundle.load(repo / "bundles" / "cup", device="cpu")

@@ -7,17 +7,9 @@ import itertools
 import json
 from pathlib import Path
 
-from training.verifier_corpus import (
-    CONSTRAINTS,
-    THINGS,
-    Task,
-    choice_items,
-    contrast_groups,
-    judge_items,
-    requirement_groups,
-    requirement_items,
-    user_words,
-)
+from training.corpus.items import choice_items, contrast_groups, judge_items, requirement_groups, requirement_items
+from training.corpus.tasks import CONSTRAINTS, Task
+from training.corpus.vocabulary import THINGS, user_words
 
 SPECS = Path(__file__).resolve().parents[2] / "sim" / "specs"
 PAPER_CLAUSES = ("serve the cup of water to the guest", "handle is covered with oil",
@@ -83,7 +75,8 @@ def test_requirement_labels_follow_every_constraint():
     constraint alone fails, or that misses the goal."""
     import random
 
-    from training.verifier_corpus import _outcomes, sample_task
+    from training.corpus.items import _outcomes
+    from training.corpus.tasks import sample_task
 
     rng = random.Random(5)
     for _ in range(300):
@@ -104,7 +97,10 @@ def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
     carried a little way up fails both), and its target is a spot."""
     import random
 
-    from training.verifier_corpus import _phase, carry_outcomes, narrate, place_outcomes, reach_outcomes, sample_task
+    from training.corpus.items import _phase
+    from training.corpus.narrations import narrate
+    from training.corpus.outcomes import carry_outcomes, place_outcomes, reach_outcomes
+    from training.corpus.tasks import sample_task
 
     block = THINGS["block"]
     plain, low, high, not_edge = (Task("", block, "block", "goal", True, c) for c in (
@@ -140,7 +136,7 @@ def test_a_thing_moved_in_short_plans_is_judged_step_by_step():
 def test_no_task_requires_and_forbids_the_same_part():
     import random
 
-    from training.verifier_corpus import sample_task
+    from training.corpus.tasks import sample_task
 
     rng = random.Random(3)
     for _ in range(2000):
