@@ -23,18 +23,17 @@ import json
 import math
 import multiprocessing as mp
 import time
-from pathlib import Path
 
 import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from bench.results import RESULTS, add_arguments, document, table, write
 from sim.env import TabletopEnv
 from sim.episode import episode_seeds
 from sim.policy import BasePolicy
 from sim.scene import CONTROL_HZ
 
-RESULTS = Path(__file__).parent / "results"
 HIGH_OUTCOMES = ("dropped_into_bowl", "bounced_out")  # a high release that left the gripper
 DELTAS_M = (1e-4, 1e-3, 1e-2)
 DIRECTIONS = 2  # random directions per perturbation kind and size
@@ -259,37 +258,34 @@ def flip_rates(rows: list[dict]) -> dict:
 
 def markdown(result: dict) -> str:
     s, cv, ch = result["setup"], result["classification"], result["chaos"]
-    lines = ["# Fork bounce-out predictability from privileged simulator state", "",
-             f"{s['episodes']} Fork episodes (seed {s['seed']}, eval stream): the base policy's pick, then a place "
-             f"forced to the high mode. {cv['rows']} high releases left the gripper: {cv['bounced_out']} bounced "
-             f"out (rate {cv['bounce_rate']:.3f}). Other place outcomes: {s['other_outcomes']}.", "",
-             f"Features at the start of the place phase: the true state and the plan's summaries "
-             f"({cv['summary_features']} features), or those and the 64x8 plan array. Repeated stratified "
-             f"{s['folds']}-fold CV x {s['repeats']}, mean +- std over folds. Majority-class baseline: accuracy "
-             f"{cv['majority_accuracy']:.3f}, balanced accuracy 0.5, AUC 0.5.", "",
-             "| features | model | accuracy | balanced accuracy | AUC |", "|---|---|---|---|---|"]
-    for feats, per_model in cv["results"].items():
-        for model, m in per_model.items():
-            cells = " | ".join(f"{m[k]['mean']:.3f} +- {m[k]['std']:.3f}" for k in ("accuracy", "balanced_accuracy",
-                                                                                     "auc"))
-            lines.append(f"| {feats} | {model} | {cells} |")
-    lines += ["", "Trees' top features (fit on all rows): "
-              + ", ".join(f"{k} {v:.2f}" for k, v in cv["tree_importances"].items())
-              + ". aim_*: the fork's middle at the plan's final xy target, relative to the bowl's centre (r: the "
-              "distance); open_*: the fork's middle where the plan starts opening the fingers.", "",
-              f"## Sensitivity to tiny perturbations ({ch['episodes']} high releases, bounce rate "
-              f"{ch['bounce_rate']:.3f})", "",
-              f"Unperturbed replays from the snapshot with the same outcome: {ch['replays_identical']}/"
-              f"{ch['episodes']}. plan_xy moves every step of the plan in xy by the distance in a random direction; "
-              f"fork_along_axis slides the held fork along its own axis by it at the start ({DIRECTIONS} draws "
-              f"each). If outcomes were independent draws at the bounce rate, reruns would flip "
-              f"{ch['coin_flip_rate']:.3f} of the time.", "",
-              "| perturbation | reruns | flip rate | episodes with a flip | flipped to |", "|---|---|---|---|---|"]
-    for name, r in ch["rates"].items():
-        to = ", ".join(f"{k} {v}" for k, v in r["flipped_to"].items()) or "-"
-        lines.append(f"| {name} | {r['reruns']} | {r['flip_rate']:.3f} | {r['episodes_with_a_flip']:.3f} | {to} |")
-    lines += ["", "## Conclusion", "", result["conclusion"], ""]
-    return "\n".join(lines)
+    metrics = {"accuracy": "accuracy", "balanced_accuracy": "balanced accuracy", "auc": "AUC"}
+    scores = [{"features": feats, "model": model,
+               **{title: f"{m[k]['mean']:.3f} +- {m[k]['std']:.3f}" for k, title in metrics.items()}}
+              for feats, per_model in cv["results"].items() for model, m in per_model.items()]
+    flips = [{"perturbation": name, "reruns": r["reruns"], "flip rate": f"{r['flip_rate']:.3f}",
+              "episodes with a flip": f"{r['episodes_with_a_flip']:.3f}",
+              "flipped to": ", ".join(f"{k} {v}" for k, v in r["flipped_to"].items()) or "-"}
+             for name, r in ch["rates"].items()]
+    return document(
+        "Fork bounce-out predictability from privileged simulator state",
+        f"{s['episodes']} Fork episodes (seed {s['seed']}, eval stream): the base policy's pick, then a place "
+        f"forced to the high mode. {cv['rows']} high releases left the gripper: {cv['bounced_out']} bounced "
+        f"out (rate {cv['bounce_rate']:.3f}). Other place outcomes: {s['other_outcomes']}.",
+        f"Features at the start of the place phase: the true state and the plan's summaries "
+        f"({cv['summary_features']} features), or those and the 64x8 plan array. Repeated stratified "
+        f"{s['folds']}-fold CV x {s['repeats']}, mean +- std over folds. Majority-class baseline: accuracy "
+        f"{cv['majority_accuracy']:.3f}, balanced accuracy 0.5, AUC 0.5.",
+        table(scores),
+        "Trees' top features (fit on all rows): " + ", ".join(f"{k} {v:.2f}" for k, v in cv["tree_importances"].items())
+        + ". aim_*: the fork's middle at the plan's final xy target, relative to the bowl's centre (r: the "
+        "distance); open_*: the fork's middle where the plan starts opening the fingers.",
+        f"## Sensitivity to tiny perturbations ({ch['episodes']} high releases, bounce rate {ch['bounce_rate']:.3f})",
+        f"Unperturbed replays from the snapshot with the same outcome: {ch['replays_identical']}/"
+        f"{ch['episodes']}. plan_xy moves every step of the plan in xy by the distance in a random direction; "
+        f"fork_along_axis slides the held fork along its own axis by it at the start ({DIRECTIONS} draws "
+        f"each). If outcomes were independent draws at the bounce rate, reruns would flip "
+        f"{ch['coin_flip_rate']:.3f} of the time.",
+        table(flips), "## Conclusion", result["conclusion"])
 
 
 def conclusion(result: dict) -> str:
@@ -318,12 +314,12 @@ def conclusion(result: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=400)
-    p.add_argument("--seed", type=int, default=0)
+    add_arguments(p, seed=0)
     p.add_argument("--chaos-episodes", type=int, default=60, help="the first N episodes' high releases are perturbed")
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--workers", type=int, default=1, help="simulator processes (1: share the cores)")
-    p.add_argument("--out", type=Path, default=RESULTS / "bounce_predictability.json")
+    add_arguments(p, out=RESULTS / "bounce_predictability.json")
     args = p.parse_args(argv)
 
     t0 = time.time()
@@ -350,10 +346,7 @@ def main(argv: list[str] | None = None) -> int:
               "rows": [{k: v for k, v in r.items() if k != "plan"} for r in rows]}
     result["conclusion"] = conclusion(result)
     result["markdown"] = markdown(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    args.out.with_suffix(".md").write_text(result["markdown"])
-    print(result["markdown"])
+    write(args.out, result, result["markdown"], indent=1)
     return 0
 
 

@@ -10,7 +10,6 @@ medians; writes JSON and a markdown table to bench/results/.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -21,7 +20,8 @@ short_openmp_spins()  # before torch loads, as `forewarn serve` does
 
 from forewarn_client import Client  # noqa: E402
 
-from bench.harness import REPO, ServerProcess, load_bundle  # noqa: E402
+from bench.harness import ServerProcess, load_bundle  # noqa: E402
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write  # noqa: E402
 from bench.service_latency import fixed_requests, stats  # noqa: E402
 from service.metrics import STAGES  # noqa: E402
 
@@ -54,37 +54,29 @@ def measure(bundles: dict[str, Path], requests: list[dict], threads: int) -> dic
 
 def markdown(r: dict) -> str:
     cols = ["end_to_end", *STAGES]
-    out = [f"# /steer of {r['bundle']} against {r['baseline']} ({r['requests']}; {r['machine']}, "
-           f"{r['threads']} torch thread(s) per server, requests in turn)", "",
-           "| bundle | " + " | ".join(f"{c} p50 (p95) ms" for c in cols) + " |",
-           "|---|" + "---|" * len(cols)]
-    for name in ("baseline", "bundle"):
-        row = r["results"][name]
-        out.append(f"| {name} | " + " | ".join(f"{row[c]['median']:.0f} ({row[c]['p95']:.0f})" for c in cols) + " |")
     base, new = r["results"]["baseline"], r["results"]["bundle"]
-    out.append("| ratio of medians | " + " | ".join(
-        f"{new[c]['median'] / base[c]['median']:.2f}x" if base[c]["median"] else "-" for c in cols) + " |")
-    return "\n".join(out) + "\n"
+    rows = [{"bundle": name, **{f"{c} p50 (p95) ms": f"{row[c]['median']:.0f} ({row[c]['p95']:.0f})" for c in cols}}
+            for name, row in (("baseline", base), ("bundle", new))]
+    rows.append({"bundle": "ratio of medians", **{f"{c} p50 (p95) ms": f"{new[c]['median'] / base[c]['median']:.2f}x"
+                                                  if base[c]["median"] else "-" for c in cols}})
+    return document(f"/steer of {r['bundle']} against {r['baseline']} ({r['requests']}; {r['machine']}, "
+                    f"{r['threads']} torch thread(s) per server, requests in turn)", table(rows))
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", type=Path, required=True)
+    add_arguments(p, bundle=REQUIRED)
     p.add_argument("--baseline", type=Path, required=True, help="the bundle to compare against")
-    p.add_argument("--requests", type=int, default=40)
-    p.add_argument("--threads", type=int, default=1, help="torch threads per server")
-    p.add_argument("--out", type=Path, help="JSON output (default bench/results/bundle_latency_<name>.json)")
+    add_arguments(p, requests=40, threads=1, out=None,
+                  help={"threads": "torch threads per server", "out": "JSON output (default "
+                        "bench/results/bundle_latency_<name>.json)"})
     args = p.parse_args()
 
     requests, source = fixed_requests(load_bundle(args.bundle), args.requests)
     results = measure({"baseline": args.baseline, "bundle": args.bundle}, requests, args.threads)
     report = {"bundle": str(args.bundle), "baseline": str(args.baseline), "requests": f"{len(requests)} {source}",
               "machine": f"{os.cpu_count()} CPU cores", "threads": args.threads, "results": results}
-    md = markdown(report)
-    print(md)
-    out = args.out or REPO / "bench" / "results" / f"bundle_latency_{args.bundle.name}.json"
-    out.write_text(json.dumps(report, indent=1))
-    out.with_suffix(".md").write_text(md)
+    write(args.out or RESULTS / f"bundle_latency_{args.bundle.name}.json", report, markdown(report), indent=1)
     return 0
 
 

@@ -25,22 +25,35 @@ from forewarn_client import Client
 from tqdm import tqdm
 
 from bench.harness import ServerProcess, multimodal_request
+from bench.results import RESULTS, add_arguments, document, table, write
 from service.episode import signature
 
-RESULTS = Path(__file__).parent / "results"
 TASK = "pick up the cup by its handle"
 KEY = "bench"
 LEGS = ("none", "repeated", "distinct")
 
 
+def markdown(r: dict) -> str:
+    n, p50, ratio = r["episode_steps"], r["p50_ms"], r["ratio"]
+    rows = [{"episode": "none", "p50 ms": f"{p50['none']:.1f}", "ratio": ""},
+            {"episode": f"{n} steps, the same each time", "p50 ms": f"{p50['repeated']:.1f}",
+             "ratio": f"{ratio['repeated']:.3f}x"},
+            {"episode": f"{n} steps, its own", "p50 ms": f"{p50['distinct']:.1f}",
+             "ratio": f"**{ratio['distinct']:.3f}x**"}]
+    return document("/steer with and without an episode",
+                    f"`python -m bench.episode_latency --bundle {r['bundle']} --task \"{r['task']}\" --requests "
+                    f"{r['requests']}`: {r['requests']} fixed requests (N={r['plans']}, msgpack), each sent without "
+                    f"an episode, with one real {n}-step episode and with a {n}-step episode of its own, interleaved.",
+                    table(rows))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", type=Path, default=Path("bundles/cup"))
-    p.add_argument("--requests", type=int, default=20, help="fixed requests, each sent both ways")
+    add_arguments(p, bundle=Path("bundles/cup"), requests=20, help={"requests": "fixed requests, each sent both ways"})
     p.add_argument("--steps", type=int, default=9, help="executed steps in the episode sent")
     p.add_argument("--plans", type=int, default=100)
     p.add_argument("--task", default=TASK)
-    p.add_argument("--out", default="episode_latency", help="results file stem in bench/results")
+    add_arguments(p, out="episode_latency", help={"out": "results file stem in bench/results"})
     args = p.parse_args()
     server = ServerProcess(args.bundle, server_id="episode-bench", settings={"episode_key": KEY,
                                                                                   "abstain_threshold": 0.0}).start()
@@ -73,15 +86,7 @@ def main() -> int:
     ratio = {leg: p50[leg] / p50["none"] for leg in LEGS[1:]}
     result = {"bundle": str(args.bundle), "task": args.task, "requests": args.requests, "plans": args.plans,
               "episode_steps": len(episode["steps"]), "p50_ms": p50, "ratio": ratio, "ms": ms}
-    (RESULTS / f"{args.out}.json").write_text(json.dumps(result, indent=2))
-    n = result["episode_steps"]
-    (RESULTS / f"{args.out}.md").write_text(
-        f"# /steer with and without an episode\n\n`python -m bench.episode_latency --bundle {args.bundle} "
-        f"--task \"{args.task}\" --requests {args.requests}`: {args.requests} fixed requests (N={args.plans}, "
-        f"msgpack), each sent without an episode, with one real {n}-step episode and with a {n}-step episode "
-        f"of its own, interleaved.\n\n| episode | p50 ms | ratio |\n| --- | --- | --- |\n"
-        f"| none | {p50['none']:.1f} | |\n| {n} steps, the same each time | {p50['repeated']:.1f} | "
-        f"{ratio['repeated']:.3f}x |\n| {n} steps, its own | {p50['distinct']:.1f} | **{ratio['distinct']:.3f}x** |\n")
+    write(RESULTS / f"{args.out}.json", result, markdown(result))
     print(json.dumps({k: v for k, v in result.items() if k != "ms"}))
     return 0
 

@@ -45,10 +45,10 @@ import numpy as np
 from forewarn_client import Client, ServerError, TransportError
 from forewarn_wire import codec
 
-from bench.harness import REPO, ServerProcess, multimodal_request
+from bench.harness import ServerProcess, multimodal_request
+from bench.results import RESULTS, add_arguments, document, table, write
 
 ANSWERS = (200, 429, 503, 504)  # the only statuses a well-formed request may get under load (504: its deadline)
-RESULTS = REPO / "bench" / "results"
 ANSWER_GRACE_S = 1.0  # a request's answer must come before its deadline + this
 WARM_UP = 1 / 6  # RSS growth is measured from this far into a run (the first requests allocate buffers)
 MIX = (("steer", 8), ("narrate", 3), ("verify_text", 3), ("verify_plans", 2), ("info", 2), ("healthz", 2))
@@ -465,43 +465,44 @@ def _last_half(s: dict) -> str:
 
 def write_table(folder: Path = RESULTS) -> Path:
     """bench/results/load.md from every load*.json there."""
-    head = ("| bundle | run | clients x s | requests | 200 | 429 | 504 | lost | duplicated | p50 / p95 / p99 ms "
-            "| own RSS MiB after warm-up -> end | own RSS, last half of the run | load average |\n|" + " --- |" * 13)
     rows = []
     for path in sorted(folder.glob("load*.json")):
         s = json.loads(path.read_text())
         statuses = s.get("statuses") or {k: sum(e["statuses"].get(k, 0) for e in s["by_endpoint"].values())
                                          for k in ("429", "504")}
         lat = s["latency_ms_200"]
-        dup = s.get("duplicated", sum("answered" in p and "times" in p for p in s.get("problems", [])))
         p95 = f"{lat['p95']:.0f}" if lat.get("p95") is not None else "-"
-        rows.append(f"| {s['bundle']} | {s.get('fault', 'HTTP load')} | {s['clients']} x {s['duration_s']:g} | "
-                    f"{s['requests']} | {s['answered_200']} | {statuses.get('429', 0)} | {statuses.get('504', 0)} | "
-                    f"{s['lost']} | {dup} | {lat['p50']:.0f} / {p95} / {lat['p99']:.0f} | "
-                    f"{s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} "
-                    f"({(s['rss_mb_end'] / s['rss_mb_start'] - 1) * 100:+.0f}%) | {_last_half(s)} | "
-                    f"{s.get('load_average', '-')} |")
+        dup = s.get("duplicated", sum("answered" in p and "times" in p for p in s.get("problems", [])))
+        rows.append({"bundle": s["bundle"], "run": s.get("fault", "HTTP load"),
+                     "clients x s": f"{s['clients']} x {s['duration_s']:g}", "requests": s["requests"],
+                     "200": s["answered_200"], "429": statuses.get("429", 0), "504": statuses.get("504", 0),
+                     "lost": s["lost"],
+                     "duplicated": dup,
+                     "p50 / p95 / p99 ms": f"{lat['p50']:.0f} / {p95} / {lat['p99']:.0f}",
+                     "own RSS MiB after warm-up -> end": f"{s['rss_mb_start']:.0f} -> {s['rss_mb_end']:.0f} "
+                                                         f"({(s['rss_mb_end'] / s['rss_mb_start'] - 1) * 100:+.0f}%)",
+                     "own RSS, last half of the run": _last_half(s), "load average": s.get("load_average", "-")})
     out = folder / "load.md"
-    out.write_text("Load and fault runs (`python -m bench.load`; 2 shared CPU cores, see the load average)\n\n"
-                   + head + "\n" + "\n".join(rows) + "\n")
+    out.write_text(document(None, "Load and fault runs (`python -m bench.load`; 2 shared CPU cores, see the load "
+                                  "average)", table(rows)))
     return out
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", type=Path, help="bundle directory (default: a tiny random bundle in a temp dir)")
+    add_arguments(p, bundle=None, help={"bundle": "bundle directory (default: a tiny random bundle in a temp dir)"})
     p.add_argument("--fault", choices=("kill", "stall"), help="two zenoh replicas; kill or stall the first")
     p.add_argument("--capacity", metavar="C,C,...", help="steer alone on one replica with default settings, "
                    "at each of these concurrencies for --duration s (writes bench/results/capacity[_<bundle>].json)")
     p.add_argument("--plans", type=int, default=100, help="--capacity: plans per decision")
-    p.add_argument("--threads", type=int, default=os.cpu_count(), help="--capacity: the replica's torch threads")
+    add_arguments(p, threads=os.cpu_count(), help={"threads": "--capacity: the replica's torch threads"})
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--duration", type=float, default=60.0, help="seconds")
     p.add_argument("--queue-size", type=int, default=8, help="server queue (small, so that 429s happen)")
     p.add_argument("--max-batch", type=int, default=4)
     p.add_argument("--deadline-ms", type=float, default=30_000, help="fault runs: each request's deadline")
     p.add_argument("--attempt-s", type=float, default=10.0, help="fault runs: a zenoh query attempt's timeout")
-    p.add_argument("--out", type=Path, help="JSON output (default: bench/results/load[_<bundle>][_<fault>].json)")
+    add_arguments(p, out=None, help={"out": "JSON output (default: bench/results/load[_<bundle>][_<fault>].json)"})
     p.add_argument("--table", action="store_true", help="only write bench/results/load.md from the JSON files")
     p.add_argument("--log-dir", type=Path, help="keep the servers' logs here (default: a temp dir)")
     args = p.parse_args()
@@ -519,9 +520,7 @@ def main() -> int:
                                    progress=True)
         summary = {**summary, "cpus": os.cpu_count(), "load_average": " ".join(f"{x:.1f}" for x in os.getloadavg())}
         print_capacity_table(summary)
-        out = args.out or RESULTS / f"capacity_{name}.json"
-        out.write_text(json.dumps(summary, indent=2))
-        print(f"wrote {out}")
+        print(f"wrote {write(args.out or RESULTS / f'capacity_{name}.json', summary)}")
         return 0 if not any(r["problems"] for r in summary["levels"]) else 1
     out = args.out or RESULTS / ("load" + "".join(f"_{x}" for x in (name, args.fault) if x) + ".json")
     settings = {"queue_size": args.queue_size, "max_batch": args.max_batch}
@@ -553,9 +552,7 @@ def main() -> int:
                "max_batch": args.max_batch, "cpus": os.cpu_count(),
                "load_average": " ".join(f"{x:.1f}" for x in os.getloadavg()), **summary}
     (print_fault_table if args.fault else print_table)(summary)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {write(out, summary)}")
     return 0 if ok else 1
 
 

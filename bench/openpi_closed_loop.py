@@ -9,37 +9,44 @@ writes bench/results/openpi_<spec>.{md,json}.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-from pathlib import Path
 
-from bench.harness import REPO
-from bench.openpi_harness import SimPolicyProcess, proxy_thread
+from bench.openpi_harness import SimPolicyProcess, steering_proxy
+from bench.results import RESULTS, add_arguments, document, table, write
 from sim.closed_loop import wilson_interval
 from sim.openpi_robot import run_trials
 from sim.spec import load_spec
 
 
+def markdown(args, rows: list[tuple[str, dict]]) -> str:
+    cells = []
+    for name, r in rows:
+        lo, hi = wilson_interval(r["successes"], r["trials"])
+        firsts = [ph for rec in r["records"] for ph in rec["phases"]]
+        fallbacks = sum(bool(ph["forewarn"] and ph["forewarn"]["fallback"]) for ph in firsts)
+        timing = [ph["server_timing"] or {} for ph in firsts]
+        med = " / ".join(f"{statistics.median(t[k] for t in timing):.1f}" if all(k in t for t in timing) else "-"
+                         for k in ("upstream_ms", "steer_ms", "proxy_ms"))
+        cells.append({"robot's policy": name, "success": f"{r['success_rate']:.2f} ({r['successes']}/{r['trials']})",
+                      "95% interval": f"{lo:.2f}-{hi:.2f}",
+                      "fallbacks": fallbacks if firsts and firsts[0]["forewarn"] else "-",
+                      "median upstream / steer / proxy ms": med})
+    return document(f"{args.spec} through openpi's WebsocketClientPolicy + ActionChunkBroker, {args.trials} trials, "
+                    f"seed {args.seed}", f"`python -m bench.openpi_closed_loop --bundle {args.bundle} --spec "
+                    f"{args.spec} --trials {args.trials}`", table(cells))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.openpi_closed_loop", description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", default="bundles/cup")
+    add_arguments(p, bundle="bundles/cup")
     p.add_argument("--spec", default="cup_serve")
-    p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--samples", type=int, default=100)
-    p.add_argument("--k", type=int, default=6)
+    add_arguments(p, trials=20, seed=0, samples=100, k=6)
     p.add_argument("--connections", type=int, default=2)
     p.add_argument("--deadline-ms", type=float, default=120000.0)
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    add_arguments(p, threads=1, out=RESULTS, help={"out": "results folder: openpi_<spec>.{md,json}"})
     args = p.parse_args(argv)
 
     import torch
-
-    from service.openpi.keymap import KeyMap
-    from service.openpi.proxy import OpenpiProxy
-    from service.openpi.steering import open_target
-    from service.openpi.upstream import Upstream
 
     torch.set_num_threads(args.threads)
     spec = load_spec(args.spec)
@@ -48,11 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         base = run_trials(upstream.url, args.spec, args.trials, args.seed)
         rows.append(("base policy, straight from the upstream", base))
-        target = open_target(f"bundle:{args.bundle}")
-        proxy = OpenpiProxy(Upstream([upstream.url], args.connections), target,
-                            KeyMap.load("libero", target.expects.cameras), samples=args.samples, k=args.k,
-                            deadline_ms=args.deadline_ms)
-        server = proxy_thread(proxy).start()
+        server, target = steering_proxy([upstream.url], args.bundle, args.samples, args.k, args.deadline_ms,
+                                        args.connections)
+        server.start()
         try:
             steered = run_trials(server.url, args.spec, args.trials, args.seed)
         finally:
@@ -61,24 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((f"FOREWARN through openpi-proxy (N={args.samples} -> K={args.k}, in process)", steered))
     finally:
         upstream.kill()
-    lines = [f"# {args.spec} through openpi's WebsocketClientPolicy + ActionChunkBroker, {args.trials} trials, "
-             f"seed {args.seed}", "", f"`python -m bench.openpi_closed_loop --bundle {args.bundle} --spec {args.spec} "
-             f"--trials {args.trials}`", "", "| robot's policy | success | 95% interval | fallbacks | "
-             "median upstream / steer / proxy ms |", "| --- | --- | --- | --- | --- |"]
-    for name, r in rows:
-        lo, hi = wilson_interval(r["successes"], r["trials"])
-        firsts = [ph for rec in r["records"] for ph in rec["phases"]]
-        fallbacks = sum(bool(ph["forewarn"] and ph["forewarn"]["fallback"]) for ph in firsts)
-        timing = [ph["server_timing"] or {} for ph in firsts]
-        med = " / ".join(f"{statistics.median(t[k] for t in timing):.1f}" if all(k in t for t in timing) else "-"
-                         for k in ("upstream_ms", "steer_ms", "proxy_ms"))
-        lines.append(f"| {name} | {r['success_rate']:.2f} ({r['successes']}/{r['trials']}) | {lo:.2f}-{hi:.2f} | "
-                     f"{fallbacks if firsts and firsts[0]['forewarn'] else '-'} | {med} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"openpi_{args.spec}.md").write_text(text)
-    (args.out / f"openpi_{args.spec}.json").write_text(json.dumps({name: r for name, r in rows}, indent=1, default=str))
+    write(args.out / f"openpi_{args.spec}.json", dict(rows), markdown(args, rows), indent=1)
     return 0
 
 

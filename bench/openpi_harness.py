@@ -72,6 +72,21 @@ def proxy_thread(proxy, port: int | None = None) -> LoopThread:
     return LoopThread(lambda stop: serve_proxy(proxy, "127.0.0.1", port, stop), port)
 
 
+def steering_proxy(upstream: list[str], bundle, samples: int, k: int, deadline_ms: float,
+                   connections: int = 1) -> tuple[LoopThread, object]:
+    """`forewarn openpi-proxy` in front of the upstream servers, steering with `bundle` in this process
+    (LIBERO's keys): its LoopThread, not started, and the steering target, to close once it stopped."""
+    from service.openpi.keymap import KeyMap
+    from service.openpi.proxy import OpenpiProxy
+    from service.openpi.steering import open_target
+    from service.openpi.upstream import Upstream
+
+    target = open_target(f"bundle:{bundle}")
+    proxy = OpenpiProxy(Upstream(upstream, connections), target, KeyMap.load("libero", target.expects.cameras),
+                        samples=samples, k=k, deadline_ms=deadline_ms)
+    return proxy_thread(proxy), target
+
+
 def wait_healthy(url: str, timeout_s: float, exited=lambda: None) -> None:
     """Until GET url/healthz answers 200 (openpi's probe)."""
     end = time.monotonic() + timeout_s

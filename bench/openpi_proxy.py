@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import statistics
 import tempfile
 import time
@@ -27,8 +26,8 @@ from pathlib import Path
 import numpy as np
 from openpi_client.base_policy import BasePolicy
 
-from bench.harness import REPO
-from bench.openpi_harness import SimPolicyProcess, openpi_server, proxy_thread
+from bench.openpi_harness import SimPolicyProcess, openpi_server, steering_proxy
+from bench.results import RESULTS, add_arguments, document, table, write
 
 
 class Sleeper(BasePolicy):
@@ -49,10 +48,6 @@ def pct(values, q) -> float:
 def overhead(bundle: str, samples: int, k: int, repeats: int, image: int) -> dict:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from service.openpi.keymap import KeyMap
-    from service.openpi.proxy import OpenpiProxy
-    from service.openpi.steering import open_target
-    from service.openpi.upstream import Upstream
     from sim.env import TabletopEnv
     from sim.openpi_policy import robot_observation
 
@@ -64,10 +59,8 @@ def overhead(bundle: str, samples: int, k: int, repeats: int, image: int) -> dic
             obs[key] = np.ascontiguousarray(np.repeat(np.repeat(obs[key], image // 64 + 1, 0), image // 64 + 1, 1)
                                             [:image, :image])
     upstream = SimPolicyProcess("cup").start()
-    target = open_target(f"bundle:{bundle}")
-    proxy = OpenpiProxy(Upstream([upstream.url], 1), target, KeyMap.load("libero", target.expects.cameras),
-                        samples=samples, k=k, deadline_ms=600000)
-    server = proxy_thread(proxy).start()
+    server, target = steering_proxy([upstream.url], bundle, samples, k, deadline_ms=600000)
+    server.start()
     try:
         direct, robot = WebsocketClientPolicy(upstream.url), WebsocketClientPolicy(server.url)
         straight, hop, own, net, reported = [], [], [], [], []
@@ -147,22 +140,46 @@ def parallel(samples: int, repeats: int, layouts: list[tuple[int, int]], sleep_m
     return rows
 
 
+def markdown(args, over: list[dict], par: list[dict]) -> str:
+    overhead_rows = []
+    for o in over:
+        n = o["overhead_beyond_the_robots_own_hop_ms"]
+        overhead_rows.append({
+            "observation images": f"{o['image']}x{o['image']}",
+            "left over p50 / p95 ms": f"{o['overhead_ms']['p50']:.2f} / {o['overhead_ms']['p95']:.2f}",
+            "beyond the robot's own hop p50 / p95 ms": f"{n['p50']:.2f} / {n['p95']:.2f}",
+            "proxy_ms p50": f"{o['proxy_ms_reported']['p50']:.2f}",
+            "baseline: one chunk straight from the upstream p50 ms (its hop)":
+                f"{o['direct_one_chunk_ms']['p50']:.2f} ({o['robot_hop_ms']['p50']:.2f})"})
+    parallel_rows = [{"upstream": r["upstream"], "servers x connections": f"{r['servers']} x {r['connections']}",
+                      "p50 ms": f"{r['p50_ms']:.0f}", "p95 ms": f"{r['p95_ms']:.0f}",
+                      "speedup vs 1 x 1": f"{r['speedup']:.2f}x"} for r in par]
+    return document("forewarn openpi-proxy",
+                    f"`python -m bench.openpi_proxy --bundle {args.bundle}` (2-core CPU, N={args.samples} -> "
+                    f"K={args.k}, {args.repeats} infers per row)",
+                    "The robot's round trip through the proxy less `upstream_ms` and `steer_ms` (all that is left, "
+                    "the robot's own websocket hop and msgpack included); the same less the robot's hop to a plain "
+                    "openpi server measured beside it (straight round trip less the server's `infer_ms`), which the "
+                    "robot pays with or without the proxy; and the proxy's `proxy_ms` (decode, key map, stack, "
+                    "before encoding).", table(overhead_rows),
+                    f"N={args.samples} chunks for one observation ({args.gather_repeats} rounds per row):",
+                    table(parallel_rows))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.openpi_proxy", description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", default="bundles/cup", help="a bundle directory, or tiny (random weights: the steering "
-                   "time is subtracted from the overhead anyway)")
-    p.add_argument("--samples", type=int, default=100)
-    p.add_argument("--k", type=int, default=6)
+    add_arguments(p, bundle="bundles/cup", samples=100, k=6, help={
+        "bundle": "a bundle directory, or tiny (random weights: the steering time is subtracted from the overhead "
+                  "anyway)"})
     p.add_argument("--repeats", type=int, default=40)
     p.add_argument("--gather-repeats", type=int, default=5)
     p.add_argument("--sleep-ms", type=float, default=20.0)
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    add_arguments(p, threads=1, out=RESULTS, help={"out": "results folder: openpi_proxy.{md,json}"})
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
-    bundle = args.bundle
+    bundle = str(args.bundle)
     if bundle == "tiny":
         from models.bundle import make_tiny_bundle
 
@@ -170,31 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     over = [overhead(bundle, args.samples, args.k, args.repeats, image) for image in (64, 224)]
     layouts = [(1, 1), (1, 4), (2, 1), (4, 1)]
     par = parallel(args.samples, args.gather_repeats, layouts, args.sleep_ms)
-    lines = ["# forewarn openpi-proxy", "", f"`python -m bench.openpi_proxy --bundle {args.bundle}` (2-core CPU, "
-             f"N={args.samples} -> K={args.k}, {args.repeats} infers per row)", "",
-             "The robot's round trip through the proxy less `upstream_ms` and `steer_ms` (all that is left, the "
-             "robot's own websocket hop and msgpack included); the same less the robot's hop to a plain openpi "
-             "server measured beside it (straight round trip less the server's `infer_ms`), which the robot pays "
-             "with or without the proxy; and the proxy's `proxy_ms` (decode, key map, stack, before encoding).", "",
-             "| observation images | left over p50 / p95 ms | beyond the robot's own hop p50 / p95 ms | "
-             "proxy_ms p50 | baseline: one chunk straight from the upstream p50 ms (its hop) |",
-             "| --- | --- | --- | --- | --- |"]
-    for o in over:
-        n = o["overhead_beyond_the_robots_own_hop_ms"]
-        lines.append(f"| {o['image']}x{o['image']} | {o['overhead_ms']['p50']:.2f} / {o['overhead_ms']['p95']:.2f} | "
-                     f"{n['p50']:.2f} / {n['p95']:.2f} | {o['proxy_ms_reported']['p50']:.2f} | "
-                     f"{o['direct_one_chunk_ms']['p50']:.2f} ({o['robot_hop_ms']['p50']:.2f}) |")
-    lines += ["", f"N={args.samples} chunks for one observation ({args.gather_repeats} rounds per row):", "",
-              "| upstream | servers x connections | p50 ms | p95 ms | speedup vs 1 x 1 |",
-              "| --- | --- | --- | --- | --- |"]
-    for r in par:
-        lines.append(f"| {r['upstream']} | {r['servers']} x {r['connections']} | {r['p50_ms']:.0f} | "
-                     f"{r['p95_ms']:.0f} | {r['speedup']:.2f}x |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "openpi_proxy.md").write_text(text)
-    (args.out / "openpi_proxy.json").write_text(json.dumps({"overhead": over, "parallel": par}, indent=1))
+    write(args.out / "openpi_proxy.json", {"overhead": over, "parallel": par}, markdown(args, over, par), indent=1)
     return 0
 
 

@@ -12,15 +12,13 @@ Writes bench/results/paper_tables_<task>.{json,md}.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 from pathlib import Path
 
 from bench.harness import ServerProcess, load_bundle
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
 from models.options import DEFAULT_K
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def steering(task: str, specs, choosers: dict[str, str], trials: int, service_trials: int, seed: int,
@@ -102,49 +100,42 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
 
 
 def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: dict) -> str:
-    methods = list(dict.fromkeys(r["method"] for r in steer_rows))
-    specs = list(dict.fromkeys((r["spec"], r["split"]) for r in steer_rows))
-    header = " | ".join(f"{s} ({sp})" for s, sp in specs)
-    bundle = f" with {meta['bundle_id']}" if meta.get("bundle_id") else ""
-    out = [f"# {task}: steering success{bundle} (trials per cell as given, seed {meta['seed']}, "
-           f"N={meta['samples']} plans -> K={DEFAULT_K}"
-           f"{'' if meta.get('weigh_outcomes', True) else '; FOREWARN chooses by the narrations alone'})", "",
-           f"| method | {header} |",
-           "|---" * (len(specs) + 1) + "|"]
-    for m in methods:
-        cells = []
-        for s, _ in specs:
-            r = next(r for r in steer_rows if r["method"] == m and r["spec"] == s)
-            lo, hi = r["ci95"]
-            cells.append(f"{r['success_rate']:.2f} ({r['successes']}/{r['trials']}; {lo:.2f}-{hi:.2f})")
-        out.append(f"| {m} | " + " | ".join(cells) + " |")
+    steering = {}  # method -> its row: a cell per spec
     for r in steer_rows:
-        if "timings_ms_median" in r:
-            t = r["timings_ms_median"]
-            out.append(f"\n{r['method']} on {r['spec']}: median of {r['decisions']} decisions, ms: "
-                       + ", ".join(f"{k} {v:.0f}" for k, v in t.items()))
-    out += ["", "# failure monitor (held-out test episodes; the narrator's narrations of imagined latents, and "
-            "beside them the verifier alone on the windows' ground-truth narrations)", "",
-            "| spec | windows | positives | accuracy | TPR | TNR | verifier alone: accuracy | TPR | TNR |",
-            "|---|---|---|---|---|---|---|---|---|"]
+        lo, hi = r["ci95"]
+        steering.setdefault(r["method"], {"method": r["method"]})[f"{r['spec']} ({r['split']})"] = (
+            f"{r['success_rate']:.2f} ({r['successes']}/{r['trials']}; {lo:.2f}-{hi:.2f})")
+    timings = [f"{r['method']} on {r['spec']}: median of {r['decisions']} decisions, ms: "
+               + ", ".join(f"{k} {v:.0f}" for k, v in r["timings_ms_median"].items())
+               for r in steer_rows if "timings_ms_median" in r]
+    f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+    monitor = []
     for r in monitor_rows:
-        f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
         g = r.get("ground_truth_narrations") or {}
-        out.append(f"| {r['spec']} ({r['split']}) | {r['windows']} | {r['positives']} | {f(r['accuracy'])} | "
-                   f"{f(r['tpr'])} | {f(r['tnr'])} | {f(g.get('accuracy'))} | {f(g.get('tpr'))} | {f(g.get('tnr'))} |")
-    return "\n".join(out) + "\n"
+        monitor.append({"spec": f"{r['spec']} ({r['split']})", "windows": r["windows"], "positives": r["positives"],
+                        "accuracy": f(r["accuracy"]), "TPR": f(r["tpr"]), "TNR": f(r["tnr"]),
+                        "verifier alone: accuracy": f(g.get("accuracy")), "verifier alone: TPR": f(g.get("tpr")),
+                        "verifier alone: TNR": f(g.get("tnr"))})
+    bundle = f" with {meta['bundle_id']}" if meta.get("bundle_id") else ""
+    title = (f"{task}: steering success{bundle} (trials per cell as given, seed {meta['seed']}, "
+             f"N={meta['samples']} plans -> K={DEFAULT_K}"
+             f"{'' if meta.get('weigh_outcomes', True) else '; FOREWARN chooses by the narrations alone'})")
+    return document(title, table(list(steering.values())), *timings,
+                    "# failure monitor (held-out test episodes; the narrator's narrations of imagined latents, and "
+                    "beside them the verifier alone on the windows' ground-truth narrations)",
+                    table(monitor) if monitor else "")
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="cup")
-    p.add_argument("--bundle", type=Path, required=True)
+    add_arguments(p, bundle=REQUIRED)
     p.add_argument("--data", type=Path, help="dataset for the failure monitor (default data/<task>.hdf5)")
     p.add_argument("--classifier", type=Path, help="Classifier-Dyn-Latent directory (sim train-classifier)")
-    p.add_argument("--trials", type=int, default=20)
+    add_arguments(p, trials=20)
     p.add_argument("--service-trials", type=int, help="trials for FOREWARN, whose steps are slow on a CPU "
                    "(default: --trials)")
-    p.add_argument("--seed", type=int, default=0)
+    add_arguments(p, seed=0)
     p.add_argument("--threshold", type=float, default=0.5, help="judge p_success >= this is 'acceptable'")
     p.add_argument("--skip-monitor", action="store_true")
     # one by default: on a shared 2-core machine a second thread spins against other work (10x slower)
@@ -179,13 +170,9 @@ def main() -> int:
             "trials": args.trials, "seed": args.seed, "samples": 100,
             "machine": f"{os.cpu_count()} CPU cores", "torch_threads": args.torch_threads,
             "weigh_outcomes": not args.no_weigh_outcomes}
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = args.results or f"paper_tables_{args.task}"
-    (RESULTS / f"{stem}.json").write_text(
-        json.dumps({"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows}, indent=1))
-    md = markdown(args.task, steer_rows, monitor_rows, meta)
-    (RESULTS / f"{stem}.md").write_text(md)
-    print(md)
+    write(RESULTS / f"{args.results or f'paper_tables_{args.task}'}.json",
+          {"meta": meta, "steering": steer_rows, "failure_monitor": monitor_rows},
+          markdown(args.task, steer_rows, monitor_rows, meta), indent=1)
     return 0
 
 

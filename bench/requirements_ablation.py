@@ -10,16 +10,14 @@ reads the dev split; the eval split is reported beside it. Writes bench/results/
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import torch
 
+from bench.results import REQUIRED, RESULTS, add_arguments, document, write
 from models.options import DEFAULT_OPTIONS
 from models.verifiers.cross_encoder import REQUIREMENTS, CrossEncoder
 from training import requirements_eval, sensitivity
 
-RESULTS = Path(__file__).parent / "results"
 CHUNK = 256  # pairs per forward pass
 
 
@@ -66,29 +64,26 @@ def _row(r: dict) -> str:
 
 
 def markdown(rows: list[dict], source: str) -> str:
-    head = ["### How the verifier reads an instruction (" + source + ", simulator phrasings)", "",
-            "| reading | split | requirements: accuracy | cup | fork | " + " | ".join(requirements_eval.KINDS)
+    # rows are built by _row, which also prints each as it is measured
+    head = ["| reading | split | requirements: accuracy | cup | fork | " + " | ".join(requirements_eval.KINDS)
             + " | forbidden part chosen | violations p < thr | fulfilling p >= thr | sensitivity flip rate |",
             "|---" * (9 + len(requirements_eval.KINDS)) + "|"]
-    return "\n".join(head + [_row(r) for r in rows]) + "\n"
+    return document(f"How the verifier reads an instruction ({source}, simulator phrasings)",
+                    "\n".join(head + [_row(r) for r in rows]), level=3)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cross-encoder", type=Path, required=True, help="a trained cross-encoder directory")
+    add_arguments(p, cross_encoder=REQUIRED)
     p.add_argument("--split", nargs="+", choices=requirements_eval.SPLITS, default=["dev"])
     p.add_argument("--combinations", type=int, default=8)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=RESULTS / "requirements_ablation.json")
+    add_arguments(p, threads=1, out=RESULTS / "requirements_ablation.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     verifier = Memoised.load(args.cross_encoder)
     verifier.cache = {}
     rows = measure(verifier, args.split, args.combinations)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"cross_encoder": str(args.cross_encoder), "rows": rows}, indent=2))
-    args.out.with_suffix(".md").write_text(markdown(rows, str(args.cross_encoder)))
-    print(markdown(rows, str(args.cross_encoder)))
+    write(args.out, {"cross_encoder": str(args.cross_encoder), "rows": rows}, markdown(rows, str(args.cross_encoder)))
 
 
 if __name__ == "__main__":

@@ -21,8 +21,8 @@ from pathlib import Path
 import torch
 
 from bench.harness import load_bundle
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
 
-RESULTS = Path(__file__).parent / "results"
 SCENE_DATA = Path("data/scene")
 DATA_SEED = 1000  # the training data is seed 0: other episodes, other initial poses
 IN_DISTRIBUTION = "training scene"
@@ -60,23 +60,22 @@ def steering_success(task: str, bundle, spec, scene: list[str], trials: int, see
 def markdown(result: dict) -> str:
     rows = result["rows"]
     base = rows[0]
-    lines = [f"# Scene shift, {result['task']} ({result['bundle']})", "",
-             f"Narration: GT accuracy of the bundle's narrations from imagined latents on every episode of a "
-             f"dataset generated with seed {DATA_SEED} in each scene (the same episodes; training data: seed 0). "
-             f"Steering: closed-loop success of `{result['spec']}`, {result['trials']} trials, FOREWARN in "
-             "process. Delta: against the training scene.", "",
-             "| scene | variation | narration windows | narration accuracy | delta | per class | steering | delta |",
-             "|---|---|---|---|---|---|---|---|"]
+    cells = []
     for r in rows:
         n, s = r["narration"], r.get("steering")
-        per_class = ", ".join(f"{c} {a:.2f} ({n['counts'][c]})" for c, a in n["per_category"].items())
-        steer = f"{s['successes']}/{s['trials']} = {s['success_rate']:.2f}" if s else "-"
-        d_steer = (f"{s['success_rate'] - base['steering']['success_rate']:+.2f}"
-                   if s and base.get("steering") and r is not base else "")
-        d_narr = f"{n['gt_accuracy'] - base['narration']['gt_accuracy']:+.2f}" if r is not base else ""
-        lines.append(f"| {r['scene']} | {' '.join(r['variation']) or 'default'} | {n['windows']} | "
-                     f"{n['gt_accuracy']:.2f} | {d_narr} | {per_class} | {steer} | {d_steer} |")
-    return "\n".join(lines) + "\n"
+        cells.append({
+            "scene": r["scene"], "variation": " ".join(r["variation"]) or "default", "narration windows": n["windows"],
+            "narration accuracy": f"{n['gt_accuracy']:.2f}",
+            "narration delta": f"{n['gt_accuracy'] - base['narration']['gt_accuracy']:+.2f}" if r is not base else "",
+            "per class": ", ".join(f"{c} {a:.2f} ({n['counts'][c]})" for c, a in n["per_category"].items()),
+            "steering": f"{s['successes']}/{s['trials']} = {s['success_rate']:.2f}" if s else "-",
+            "steering delta": (f"{s['success_rate'] - base['steering']['success_rate']:+.2f}"
+                               if s and base.get("steering") and r is not base else "")})
+    return document(f"Scene shift, {result['task']} ({result['bundle']})",
+                    f"Narration: GT accuracy of the bundle's narrations from imagined latents on every episode of a "
+                    f"dataset generated with seed {DATA_SEED} in each scene (the same episodes; training data: seed "
+                    f"0). Steering: closed-loop success of `{result['spec']}`, {result['trials']} trials, FOREWARN in "
+                    "process. Deltas: against the training scene.", table(cells))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,14 +84,14 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", choices=sorted(VARIATIONS), required=True)
-    p.add_argument("--bundle", type=Path, required=True)
+    add_arguments(p, bundle=REQUIRED)
     p.add_argument("--episodes", type=int, default=60, help="episodes per shifted dataset")
-    p.add_argument("--trials", type=int, default=20, help="closed-loop trials per scene (0: narration only)")
-    p.add_argument("--seed", type=int, default=0, help="closed-loop trial seed (the same in every scene)")
+    add_arguments(p, trials=20, seed=0, help={"trials": "closed-loop trials per scene (0: narration only)",
+                                              "seed": "closed-loop trial seed (the same in every scene)"})
     p.add_argument("--workers", type=int, default=1, help="simulator processes generating the datasets")
     p.add_argument("--only", nargs="+", help="these variations only (names as in VARIATIONS)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1: two tasks can share 2 cores)")
-    p.add_argument("--out", type=Path, help="JSON result (default bench/results/scene_shift_<task>.json)")
+    add_arguments(p, threads=1, out=None, help={"threads": "torch threads (1: two tasks can share 2 cores)",
+                                                "out": "JSON result (default bench/results/scene_shift_<task>.json)"})
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -112,10 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row), flush=True)
     result = {"task": args.task, "bundle": bundle.bundle_id, "spec": spec.name, "trials": args.trials, "rows": rows}
     result["markdown"] = markdown(result)
-    out = args.out or RESULTS / f"scene_shift_{args.task}.json"
-    out.write_text(json.dumps(result, indent=2))
-    out.with_suffix(".md").write_text(result["markdown"])
-    print(result["markdown"])
+    write(args.out or RESULTS / f"scene_shift_{args.task}.json", result, result["markdown"])
     return 0
 
 

@@ -23,7 +23,6 @@ bench/results/.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
@@ -46,6 +45,7 @@ import torch  # noqa: E402
 from forewarn_client import Client  # noqa: E402
 
 from bench.harness import REPO, ServerProcess, load_bundle, multimodal_request  # noqa: E402
+from bench.results import RESULTS, add_arguments, document, table, write  # noqa: E402
 from models.aggregate import aggregate_plans, standardize  # noqa: E402
 from models.backbone import serving_dtype  # noqa: E402
 from models.lm_runtime import RuntimeMemory  # noqa: E402
@@ -341,7 +341,8 @@ def decoding_candidates(bundles: dict[tuple, object], requests: list[dict], opti
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bundle", help="bundle directory (default: bundles/cup, else an untrained timing bundle)")
+    add_arguments(parser, bundle=None, help={"bundle": "bundle directory (default: bundles/cup, else an untrained "
+                                                       "timing bundle)"})
     parser.add_argument("--quick", action="store_true", help="tiny random bundle, 3 repetitions")
     parser.add_argument("--reps", type=int, default=5, help="sequential requests per transport")
     parser.add_argument("--n", type=int, default=100, help="plans per request")
@@ -349,12 +350,12 @@ def main() -> int:
     parser.add_argument("--per-client", type=int, default=2, help="requests per client in the throughput runs")
     parser.add_argument("--baseline-reps", type=int, default=3)
     parser.add_argument("--reasoning-tokens", type=int, default=64, help="free-text reasoning length (baseline)")
-    parser.add_argument("--threads", type=int, default=usable_cores(),
-                        help="torch threads, server and in process (default: the server's, one per usable core)")
+    add_arguments(parser, threads=usable_cores(), help={
+        "threads": "torch threads, server and in process (default: the server's, one per usable core)"})
     parser.add_argument("--calibration", choices=CALIBRATIONS,
                         help="the service's choice calibration (default: the bundle's)")
     parser.add_argument("--no-tslearn", action="store_true", help="skip the tslearn aggregation reference")
-    parser.add_argument("--out", help="JSON output (default bench/results/service-<bundle>.json)")
+    add_arguments(parser, out=None, help={"out": "JSON output (default bench/results/service-<bundle>.json)"})
     parser.add_argument("--candidates", type=int, default=50,
                         help="fixed requests for the decoding-candidate rows (0: skip them)")
     parser.add_argument("--only-candidates", action="store_true", help="the decoding-candidate rows alone")
@@ -479,13 +480,8 @@ def write_results(args, results: dict, bundle, options=None) -> int:
             print(f"  aggregation of {min(10, len(requests))} fixed requests' plans ...", flush=True)
             results["aggregation"][source] = aggregation_vs_tslearn([r["plans"] for r in requests[:10]],
                                                                     args.no_tslearn)
-    md = report_markdown(results)
-    print("\n" + md)
     name = results["bundle_id"].split("@")[0] + (f"-{args.calibration}" if args.calibration else "")
-    out = Path(args.out) if args.out else REPO / "bench" / "results" / f"service-{name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2))
-    out.with_suffix(".md").write_text(md)
+    out = write(args.out or RESULTS / f"service-{name}.json", results, report_markdown(results))
     print(f"wrote {out} and {out.with_suffix('.md').name}")
     return 0
 
@@ -494,75 +490,61 @@ def report_markdown(r: dict) -> str:
     """The tables of a run as markdown: printed, and written next to the JSON (a section for each part
     the run measured)."""
     ms = lambda v: f"{v:.0f}"  # noqa: E731
-    out = [f"# /steer N={r['n']} -> K={r['k']}", "",
-           f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads "
-           f"({', '.join(f'{k}={v}' for k, v in r.get('openmp_env', {}).items()) or 'OpenMP defaults'}), "
-           f"{r['cpu_count']} CPU cores, choice calibration {r.get('choice_calibration', 'of the bundle')}, "
-           f"{r['time']}, load average {r['load_average_at_start']:.2f} at the start.", ""]
+    parts = [f"Bundle {r['bundle_id']} ({r['bundle_origin']}), {r['torch_threads']} torch threads "
+             f"({', '.join(f'{k}={v}' for k, v in r.get('openmp_env', {}).items()) or 'OpenMP defaults'}), "
+             f"{r['cpu_count']} CPU cores, choice calibration {r.get('choice_calibration', 'of the bundle')}, "
+             f"{r['time']}, load average {r['load_average_at_start']:.2f} at the start."]
     if "cold_start_s" in r:
-        out += [f"Cold start (`forewarn serve` to /readyz 200): {r['cold_start_s']:.1f} s.", ""]
+        parts.append(f"Cold start (`forewarn serve` to /readyz 200): {r['cold_start_s']:.1f} s.")
     if "baseline_paper_style_ms" in r:
-        out += ["## Latency by stage, in process, same bundle, alternating runs (median ms)", "",
-                "| pipeline | " + " | ".join(STAGES[1:]) + " |", "|---" * len(STAGES) + "|"]
-        for label, key in (("paper-style sequential baseline (plain greedy)", "baseline_paper_style_ms"),
-                           ("FOREWARN service pipeline", "service_pipeline_inprocess_ms")):
-            out.append(f"| {label} | " + " | ".join(ms(r[key][s]["median"]) for s in STAGES[1:]) + " |")
-        out += ["", "Speed-up vs the sequential baseline: "
-                + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()) + ".", ""]
+        rows = [{"pipeline": label, **{s: ms(r[key][s]["median"]) for s in STAGES[1:]}}
+                for label, key in (("paper-style sequential baseline (plain greedy)", "baseline_paper_style_ms"),
+                                   ("FOREWARN service pipeline", "service_pipeline_inprocess_ms"))]
+        parts += ["## Latency by stage, in process, same bundle, alternating runs (median ms)", table(rows),
+                  "Speed-up vs the sequential baseline: "
+                  + ", ".join(f"{k} {v:.2f}x" for k, v in r["speedup_vs_baseline"].items()) + "."]
     if "transports" in r:
-        out += ["## End to end over each transport (ms; server stages are medians)", "",
-                "| transport | e2e median | e2e p95 | " + " | ".join(STAGES[:-1]) + " |",
-                "|---" * (len(STAGES) + 2) + "|"]
-        rows = list(r["transports"].items())
+        runs = list(r["transports"].items())
         if "under_load" in r:
-            rows.append((f"http-msgpack, beside a process busy on {r['under_load']['load_threads']} threads",
+            runs.append((f"http-msgpack, beside a process busy on {r['under_load']['load_threads']} threads",
                          r["under_load"]))
-        for name, t in rows:
-            e = t["end_to_end_ms"]
-            out.append(f"| {name} | {ms(e['median'])} | {ms(e['p95'])} | "
-                       + " | ".join(ms(t["server_ms"][s]["median"]) for s in STAGES[:-1]) + " |")
+        rows = [{"transport": name, "e2e median": ms(t["end_to_end_ms"]["median"]),
+                 "e2e p95": ms(t["end_to_end_ms"]["p95"]), **{s: ms(t["server_ms"][s]["median"]) for s in STAGES[:-1]}}
+                for name, t in runs]
+        parts += ["## End to end over each transport (ms; server stages are medians)", table(rows)]
         if "under_load" in r:
             quiet = r["transports"]["http-msgpack"]["end_to_end_ms"]["median"]
-            out += ["", f"Under the competing load the msgpack p50 is "
-                        f"{r['under_load']['end_to_end_ms']['median'] / quiet:.2f}x its value without it."]
-        out += [""]
+            parts.append(f"Under the competing load the msgpack p50 is "
+                         f"{r['under_load']['end_to_end_ms']['median'] / quiet:.2f}x its value without it.")
     if "throughput" in r:
-        out += ["## Throughput", "", "| clients | req/s | latency median | latency p95 | mean batch |",
-                "|---|---|---|---|---|"]
-        for t in r["throughput"]:
-            out.append(f"| {t['concurrency']} | {t['throughput_per_s']:.2f} | {ms(t['latency_ms']['median'])} | "
-                       f"{ms(t['latency_ms']['p95'])} | {t['mean_batch_size']:.2f} |")
-        out += [""]
+        rows = [{"clients": t["concurrency"], "req/s": f"{t['throughput_per_s']:.2f}",
+                 "latency median": ms(t["latency_ms"]["median"]), "latency p95": ms(t["latency_ms"]["p95"]),
+                 "mean batch": f"{t['mean_batch_size']:.2f}"} for t in r["throughput"]]
+        parts += ["## Throughput", table(rows)]
     if "decoding_candidates" in r:
         dc = r["decoding_candidates"]
-        rows = dc["rows"]
-        n = next(iter(rows.values()))["requests"]
-        out += [f"## LM decoding candidates, in process, {n} fixed requests ({dc['requests']})", "",
-                "Median ms by stage; identical = the narrations (all K of a request) and the choice of the "
-                "first row, request by request; same outcome = narrations naming the first row's outcome "
-                "category (the matcher of narration GT accuracy).", "",
-                "| decoding | " + " | ".join(STAGES[1:]) + " | identical narrations | same outcome | "
-                "identical choices |", "|---" * (len(STAGES) + 3) + "|"]
-        for name, row in rows.items():
-            out.append(f"| {name} | " + " | ".join(ms(row["stage_ms"][s]["median"]) for s in STAGES[1:])
-                       + f" | {row['identical_narrations']}/{n} ({row['identical_narration_count']}/"
-                         f"{row['narrations_compared']} texts) | {row['same_category_count']}/"
-                         f"{row['narrations_compared']} | {row['identical_choices']}/{n} |")
-        changed = [c for row in rows.values() for c in row["changed"]]
+        n = next(iter(dc["rows"].values()))["requests"]
+        rows = [{"decoding": name, **{s: ms(row["stage_ms"][s]["median"]) for s in STAGES[1:]},
+                 "identical narrations": f"{row['identical_narrations']}/{n} ({row['identical_narration_count']}/"
+                                         f"{row['narrations_compared']} texts)",
+                 "same outcome": f"{row['same_category_count']}/{row['narrations_compared']}",
+                 "identical choices": f"{row['identical_choices']}/{n}"} for name, row in dc["rows"].items()]
+        parts += [f"## LM decoding candidates, in process, {n} fixed requests ({dc['requests']})",
+                  "Median ms by stage; identical = the narrations (all K of a request) and the choice of the "
+                  "first row, request by request; same outcome = narrations naming the first row's outcome "
+                  "category (the matcher of narration GT accuracy).", table(rows)]
+        changed = [c for row in dc["rows"].values() for c in row["changed"]]
         if changed:
-            out += ["", "Changed narrations (first row's, then the candidate's):", ""]
-            out += [f"- {a!r} -> {b!r}" for a, b in changed[:10]]
-        out += [""]
+            parts += ["Changed narrations (first row's, then the candidate's):",
+                      "\n".join(f"- {a!r} -> {b!r}" for a, b in changed[:10])]
     if "aggregation" in r:
-        out += ["## Aggregation of N=100 into K=6 (median ms per plan set; tslearn on the same standardised plans)",
-                "", "| plans | sets | ours | tslearn | speed-up | ARI mean (min) |", "|---|---|---|---|---|---|"]
-        for name, a in r["aggregation"].items():
-            ref = (f"{a['tslearn_ms']:.0f} | {a['speedup']:.0f}x | {a['ari_mean']:.3f} ({a['ari_min']:.3f})"
-                   if "tslearn_ms" in a else "- | - | -")
-            out.append(f"| {name} | {a['plan_sets']} | {a['ours_ms']:.1f} | {ref} |")
-        out += [""]
-    return "\n".join(out).rstrip() + "\n"
-
+        rows = [{"plans": name, "sets": a["plan_sets"], "ours": f"{a['ours_ms']:.1f}",
+                 **({"tslearn": f"{a['tslearn_ms']:.0f}", "speed-up": f"{a['speedup']:.0f}x",
+                     "ARI mean (min)": f"{a['ari_mean']:.3f} ({a['ari_min']:.3f})"} if "tslearn_ms" in a else
+                    {"tslearn": "-", "speed-up": "-", "ARI mean (min)": "-"})} for name, a in r["aggregation"].items()]
+        parts += ["## Aggregation of N=100 into K=6 (median ms per plan set; tslearn on the same standardised plans)",
+                  table(rows)]
+    return document(f"/steer N={r['n']} -> K={r['k']}", *parts)
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -21,20 +21,17 @@ verifier stage's closed loop with perfect narrations. A diagnosis, never a selec
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from bench.results import REQUIRED, RESULTS, add_arguments, write
 from examples.so101.env import MAX_STEPS, So101
 from examples.so101.outcomes import NARRATIONS, PROGRESS, SCORED, STEP_FITS, fits_in_context, segment_category
 from examples.so101.policy import ModePolicy
 from examples.so101.run import episode
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def true_steps(env: So101, plans: np.ndarray) -> list[str]:
@@ -115,12 +112,10 @@ def closed_loop(description: str, chooser: str, p_success: dict[str, float] | No
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cross-encoder", type=Path,
-                   help="a cross-encoder directory; without it only the truth-reading choosers run")
-    p.add_argument("--name", required=True, help="results file: bench/results/so101_ceiling_<name>.json")
-    p.add_argument("--trials", type=int, default=20)
-    p.add_argument("--samples", type=int, default=8)
-    p.add_argument("--seed", type=int, default=1000, help="the closed loop's seeds, as examples.so101.run")
+    add_arguments(p, cross_encoder=None, name=REQUIRED, trials=20, samples=8, seed=1000, help={
+        "cross_encoder": "a cross-encoder directory; without it only the truth-reading choosers run",
+        "name": "results file: bench/results/so101_ceiling_<name>.json",
+        "seed": "the closed loop's seeds, as examples.so101.run"})
     p.add_argument("--choosers", nargs="+", default=list(CHOOSERS), choices=CHOOSERS)
     p.add_argument("--descriptions", nargs="+", default=list(SCORED)[:3], choices=list(SCORED))
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step budget")
@@ -145,7 +140,7 @@ def main() -> None:
                                      verifier=verifier)
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)
-    (RESULTS / f"so101_ceiling_{args.name}.json").write_text(json.dumps(result, indent=2))
+    write(RESULTS / f"so101_ceiling_{args.name}.json", result)
 
 
 if __name__ == "__main__":

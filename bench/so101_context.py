@@ -18,19 +18,17 @@ rank correlation over each episode's steps (episodes whose true progress varies)
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
 from examples.so101.outcomes import NARRATIONS, PROGRESS, SCORED, fits_in_context
 from models.bundle import Bundle
 from models.options import DEFAULT_OPTIONS
 from models.steering import _posterior
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def spearman(a: list[float], b: list[float]) -> float:
@@ -95,36 +93,31 @@ def evaluate(bundle: Bundle, data: Path, threshold: float = DEFAULT_OPTIONS.abst
 
 
 def markdown(result: dict) -> str:
-    rows = [f"### In-context verdicts on {result['episodes']} held-out episodes ({result['steps']} steps), "
-            f"`{result['bundle']}`", "",
-            "| description | steps that fit (truth) | verdict (narration) | verdict, observed history | "
-            "expected (class posterior) | oracle (true narrations) |", "|---|---|---|---|---|---|"]
-    for d, a in result["agreement"].items():
-        rows.append(f"| {d} | {a['fits']:.3f} | {a['verdict']:.3f} | {a['observed']:.3f} | {a['expected']:.3f} | "
-                    f"{a['oracle']:.3f} |")
-    m = result["agreement_mean"]
-    rows.append(f"| mean | | {m['verdict']:.3f} | {m['observed']:.3f} | {m['expected']:.3f} | {m['oracle']:.3f} |")
+    columns = {"verdict": "verdict (narration)", "observed": "verdict, observed history",
+               "expected": "expected (class posterior)", "oracle": "oracle (true narrations)"}
+    rows = [{"description": d, "steps that fit (truth)": f"{a['fits']:.3f}",
+             **{title: f"{a[k]:.3f}" for k, title in columns.items()}} for d, a in result["agreement"].items()]
+    rows.append({"description": "mean", "steps that fit (truth)": "",
+                 **{title: f"{result['agreement_mean'][k]:.3f}" for k, title in columns.items()}})
+    progress = ""
     if "progress" in result:
         p = result["progress"]
-        rows += ["", f"Progress against the true progress, Spearman over each of {p['episodes']} episodes: median "
-                 f"{p['spearman_median']:.3f}, mean {p['spearman_mean']:.3f}; over all steps {p['all_steps']:.3f}."]
-    return "\n".join(rows) + "\n"
+        progress = (f"Progress against the true progress, Spearman over each of {p['episodes']} episodes: median "
+                    f"{p['spearman_median']:.3f}, mean {p['spearman_mean']:.3f}; over all steps {p['all_steps']:.3f}.")
+    return document(f"In-context verdicts on {result['episodes']} held-out episodes ({result['steps']} steps), "
+                    f"`{result['bundle']}`", table(rows), progress, level=3)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", type=Path, required=True)
+    add_arguments(p, bundle=REQUIRED)
     p.add_argument("--data", type=Path, required=True, help="the bundle's labelled training data (its test split)")
-    p.add_argument("--name", required=True, help="results file stem: bench/results/so101_context_<name>")
-    p.add_argument("--threads", type=int, default=1)
+    add_arguments(p, name=REQUIRED, threads=1, help={"name": "results file stem: bench/results/so101_context_<name>"})
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     with torch.no_grad():  # not inference_mode: the LM's prefix cache tracks its weights' versions
         result = evaluate(Bundle.load(args.bundle, "cpu"), args.data)
-    out = RESULTS / f"so101_context_{args.name}"
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    out.with_suffix(".md").write_text(markdown(result))
-    print(markdown(result))
+    write(RESULTS / f"so101_context_{args.name}.json", result, markdown(result))
 
 
 if __name__ == "__main__":

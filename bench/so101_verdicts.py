@@ -9,15 +9,12 @@ narrator or the simulator. A diagnosis, never a selection: the descriptions are 
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import torch
 
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
 from examples.so101.outcomes import NARRATIONS, STEP_FITS
 from models.verifiers.cross_encoder import CrossEncoder
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def verdicts(verifier: CrossEncoder, threshold: float = 0.5) -> dict:
@@ -31,28 +28,23 @@ def verdicts(verifier: CrossEncoder, threshold: float = 0.5) -> dict:
 
 def markdown(result: dict, source: str) -> str:
     descriptions = list(result["p_success"])
-    rows = [f"### SO-101 step narrations judged by {source} (p_success; * = should fit, threshold "
-            f"{result['threshold']})", "", "| step | " + " | ".join(descriptions) + " |",
-            "|---|" + "---|" * len(descriptions)]
-    for step in NARRATIONS:
-        cells = [f"{result['p_success'][d][step]:.3f}{' *' if step in STEP_FITS[d] else ''}" for d in descriptions]
-        rows.append(f"| {step} | " + " | ".join(cells) + " |")
-    rows.append("| right | " + " | ".join(f"{result['right'][d]}/{result['steps']}" for d in descriptions) + " |")
-    return "\n".join(rows) + f"\n\nAgreement: {result['agreement']:.3f}\n"
+    rows = [{"step": step, **{d: f"{result['p_success'][d][step]:.3f}{' *' if step in STEP_FITS[d] else ''}"
+                              for d in descriptions}} for step in NARRATIONS]
+    rows.append({"step": "right", **{d: f"{result['right'][d]}/{result['steps']}" for d in descriptions}})
+    return document(f"SO-101 step narrations judged by {source} (p_success; * = should fit, threshold "
+                    f"{result['threshold']})", table(rows), f"Agreement: {result['agreement']:.3f}", level=3)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cross-encoder", type=Path, required=True, help="a cross-encoder directory (or a run's verifier/)")
-    p.add_argument("--name", required=True, help="results file stem: bench/results/so101_verdicts_<name>")
-    p.add_argument("--threads", type=int, default=1)
+    add_arguments(p, cross_encoder=REQUIRED, name=REQUIRED, threads=1, help={
+        "cross_encoder": "a cross-encoder directory (or a run's verifier/)",
+        "name": "results file stem: bench/results/so101_verdicts_<name>"})
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     result = verdicts(CrossEncoder.load(args.cross_encoder))
-    out = RESULTS / f"so101_verdicts_{args.name}"
-    out.with_suffix(".json").write_text(json.dumps({"source": str(args.cross_encoder), **result}, indent=2))
-    out.with_suffix(".md").write_text(markdown(result, f"`{args.cross_encoder}`"))
-    print(markdown(result, f"`{args.cross_encoder}`"))
+    write(RESULTS / f"so101_verdicts_{args.name}.json", {"source": str(args.cross_encoder), **result},
+          markdown(result, f"`{args.cross_encoder}`"))
 
 
 if __name__ == "__main__":

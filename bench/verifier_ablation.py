@@ -14,7 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+from bench.results import RESULTS, add_arguments, document, kept, table, write
+
 KEYS = ("contrast_seen", "contrast_unseen", "judge_unseen", "sensitivity_dev")
 
 
@@ -37,38 +38,30 @@ def row(label: str, run: Path) -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    out = ["| run | lr | contrast groups + judge items / step (judge from) | steps (s) | best @ | "
-           "contrast seen | contrast unseen | judge unseen | dev sensitivity | last: contrast unseen / dev sens. |",
-           "|" + "---|" * 10]
+    cells = []
     for r in rows:
         s, b, last = r["settings"], r["best"], r["last"]
-        mix = f"{s.get('groups_per_step')} + {s.get('judge_per_step')} ({s.get('judge_from', 0)})"
-        out.append(f"| {r['run']} | {s.get('lr')} | {mix} | {r['steps']} ({r['train_seconds']}) | {r['best_step']} | "
-                   f"{b['contrast_seen']} | {b['contrast_unseen']} | {b['judge_unseen']} | {b['sensitivity_dev']} | "
-                   f"{last['contrast_unseen']} / {last['sensitivity_dev']} |")
-    return "\n".join(out) + "\n"
-
-
-def write_table(out: Path, rows: list[dict], md: str) -> None:
-    """rows as JSON at `out`, the markdown table beside it (.md), and the table on stdout."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2))
-    out.with_suffix(".md").write_text(md)
-    print(md)
+        cells.append({"run": r["run"], "lr": s.get("lr"),
+                      "contrast groups + judge items / step (judge from)":
+                          f"{s.get('groups_per_step')} + {s.get('judge_per_step')} ({s.get('judge_from', 0)})",
+                      "steps (s)": f"{r['steps']} ({r['train_seconds']})", "best @": r["best_step"],
+                      "contrast seen": b["contrast_seen"], "contrast unseen": b["contrast_unseen"],
+                      "judge unseen": b["judge_unseen"], "dev sensitivity": b["sensitivity_dev"],
+                      "last: contrast unseen / dev sens.": f"{last['contrast_unseen']} / {last['sensitivity_dev']}"})
+    return document(None, table(cells))
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
-    p.add_argument("--out", type=Path, default=RESULTS / "verifier_ablation.json")
+    add_arguments(p, out=RESULTS / "verifier_ablation.json")
     p.add_argument("--keep", action="store_true", help="add to the rows in --out (a row of the same run directory "
                    "is replaced): runs whose directories are gone stay in the table")
     args = p.parse_args()
     rows = [row(label, Path(path)) for label, _, path in (r.rpartition("=") for r in args.runs)]
-    if args.keep and args.out.is_file():
-        dirs = {r["dir"] for r in rows}
-        rows = [r for r in json.loads(args.out.read_text()) if r["dir"] not in dirs] + rows
-    write_table(args.out, rows, markdown(rows))
+    if args.keep:
+        rows = kept(args.out, rows, "dir")
+    write(args.out, rows, markdown(rows))
     return 0
 
 

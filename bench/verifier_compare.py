@@ -22,14 +22,14 @@ from pathlib import Path
 
 import torch
 
-from bench.verifier_ablation import record, write_table
+from bench.results import RESULTS, add_arguments, document, kept, table, write
+from bench.verifier_ablation import record
 from models.verifiers import VerifierError
 from training.corpus.items import choice_items, contrast_groups, judge_items, paper_choice_items
 from training.corpus.tasks import PAPER_TASKS
 from training.sensitivity import evaluate as sensitivity
 from training.sensitivity import load_pairs, sim_narrations
 
-RESULTS = Path(__file__).parent / "results"
 PAPER = ("cup_serve", "cup_oily_handle", "fork_sanitation", "fork_contact")
 
 
@@ -106,20 +106,19 @@ def row(name: str, verifier, settings: dict, n: int, seed: int) -> dict:
     return r
 
 
-def markdown(rows: list[dict]) -> str:
-    head = ("| verifier | training | choice seen | choice unseen | contrast seen | contrast unseen | judge unseen | "
-            + " | ".join(PAPER) + " | sensitivity (explicit / indirect) | verify ms, K=6, 1 thread |")
-    lines = [head, "|" + "---|" * (9 + len(PAPER))]
+def markdown(rows: list[dict], note: str = "") -> str:
+    cells = []
     for r in rows:
         cls = r["sensitivity_by_class"]
         unanswered = f" ({r['unanswered_items']} items answered unusably: wrong)" if r.get("unanswered_items") else ""
-        lines.append(f"| {r['verifier']} | {r.get('training', '')}{unanswered} | {r['choice_seen']} | "
-                     f"{r['choice_unseen']} | "
-                     f"{r['contrast_seen']} | {r['contrast_unseen']} | {r['judge_unseen']} | "
-                     + " | ".join(str(r["paper"][p]) for p in PAPER)
-                     + f" | {r['sensitivity']} ({cls.get('explicit')} / {cls.get('indirect')})"
-                     f" | {r['latency_ms_k6']} |")
-    return "\n".join(lines) + "\n"
+        cells.append({"verifier": r["verifier"], "training": f"{r.get('training', '')}{unanswered}",
+                      **{k.replace("_", " "): r[k] for k in ("choice_seen", "choice_unseen", "contrast_seen",
+                                                             "contrast_unseen", "judge_unseen")},
+                      **{p: r["paper"][p] for p in PAPER},
+                      "sensitivity (explicit / indirect)":
+                          f"{r['sensitivity']} ({cls.get('explicit')} / {cls.get('indirect')})",
+                      "verify ms, K=6, 1 thread": r["latency_ms_k6"]})
+    return document(None, note, table(cells))
 
 
 def _training_summary(report: dict) -> str:
@@ -143,9 +142,7 @@ def main() -> int:
                    help="OpenAI-compatible chat endpoints, one row each (the first --bundle's prompts)")
     p.add_argument("--openai-label", default="", help="what serves the endpoints, for the row's training column")
     p.add_argument("--n", type=int, default=96, help="corpus items per split")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", type=Path, default=RESULTS / "verifier_compare.json")
+    add_arguments(p, seed=0, threads=1, out=RESULTS / "verifier_compare.json")
     p.add_argument("--keep", action="store_true", help="add to the rows already in --out (a row of the same name "
                    "is replaced), so that slow rows can be measured in separate runs")
     p.add_argument("--note", default="", help="a paragraph above the table: the machine, what shared it")
@@ -168,10 +165,9 @@ def main() -> int:
     for path in args.cross_encoder:
         rows.append(row(f"cross-encoder {path.parent.name}", CrossEncoder.load(path),
                         {"training": _training_summary(record(path.parent))}, args.n, args.seed))
-    if args.keep and args.out.is_file():
-        names = {r["verifier"] for r in rows}
-        rows = [r for r in json.loads(args.out.read_text()) if r["verifier"] not in names] + rows
-    write_table(args.out, rows, (args.note.strip() + "\n\n" if args.note.strip() else "") + markdown(rows))
+    if args.keep:
+        rows = kept(args.out, rows, "verifier")
+    write(args.out, rows, markdown(rows, args.note))
     return 0
 
 

@@ -14,18 +14,15 @@ bench/results/verify_stage.{json,md}.
 from __future__ import annotations
 
 import argparse
-import json
 import random
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
+from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
 from models.verifiers.cross_encoder import REQUIREMENTS, CrossEncoder
 from training import requirements_eval, sensitivity
-
-RESULTS = Path(__file__).parent / "results"
 
 
 def requests(k: int, seed: int, n: int) -> list[tuple[str, str, list[str]]]:
@@ -84,23 +81,18 @@ def summary(times: dict) -> dict:
 
 
 def markdown(result: dict) -> str:
-    rows = [f"### Verify stage, K={result['k']}, {result['threads']} torch thread(s), {result['source']}", "",
-            "| reading | narrations | requests | median ms | p95 ms | median vs today |", "|---|---|---|---|---|---|"]
-    for reading, kinds in result["readings"].items():
-        rows += [f"| {reading} | {kind} | {s['requests']} | {s['median_ms']:.1f} | {s['p95_ms']:.1f} | "
-                 f"{s['vs_today']:.2f}x |" for kind, s in kinds.items()]
-    return "\n".join(rows) + "\n"
+    rows = [{"reading": reading, "narrations": kind, "requests": s["requests"], "median ms": f"{s['median_ms']:.1f}",
+             "p95 ms": f"{s['p95_ms']:.1f}", "median vs today": f"{s['vs_today']:.2f}x"}
+            for reading, kinds in result["readings"].items() for kind, s in kinds.items()]
+    return document(f"Verify stage, K={result['k']}, {result['threads']} torch thread(s), {result['source']}",
+                    table(rows), level=3)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cross-encoder", type=Path, required=True)
-    p.add_argument("--k", type=int, default=6)
-    p.add_argument("--requests", type=int, default=150)
+    add_arguments(p, cross_encoder=REQUIRED, k=6, requests=150)
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=RESULTS / "verify_stage.json")
+    add_arguments(p, threads=1, seed=0, out=RESULTS / "verify_stage.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     verifier = CrossEncoder.load(args.cross_encoder)
@@ -108,10 +100,7 @@ def main() -> None:
     measure(verifier, reqs[:10], 1)  # warm-up
     result = {"k": args.k, "threads": args.threads, "source": str(args.cross_encoder), "requests": len(reqs),
               "readings": summary(measure(verifier, reqs, args.repeats))}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    args.out.with_suffix(".md").write_text(markdown(result))
-    print(markdown(result))
+    write(args.out, result, markdown(result))
 
 
 if __name__ == "__main__":

@@ -7,14 +7,13 @@ batch, per preset. Prints a table of median / p95 and writes JSON to bench/resul
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from bench.results import RESULTS, add_arguments, write
 from models.world_model import WorldModel, WorldModelConfig
 
 
@@ -40,7 +39,7 @@ def main() -> None:
     p.add_argument("--ks", nargs="+", type=int, default=[6, 100])
     p.add_argument("--horizon", type=int, default=64)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "world_model.json")
+    add_arguments(p, out=RESULTS / "world_model.json", help={"out": "JSON output"})
     args = p.parse_args()
     rows = []
     for preset in args.presets:
@@ -56,10 +55,9 @@ def main() -> None:
     for r in rows:
         print(f"{r['preset']:8} {r['params'] / 1e6:7.1f}M {r['K']:4d} {r['T']:4d} {r['median_ms']:10.1f} "
               f"{r['p95_ms']:8.1f} {r['median_ms'] / r['K']:8.2f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"device": args.device, "machine": platform.processor() or platform.machine(),
-                                    "threads": torch.get_num_threads(), "rows": rows}, indent=2))
-    print(f"wrote {args.out}")
+    out = write(args.out, {"device": args.device, "machine": platform.processor() or platform.machine(),
+                           "threads": torch.get_num_threads(), "rows": rows})
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

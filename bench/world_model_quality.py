@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-RESULTS = Path(__file__).parent / "results"
+from bench.results import RESULTS, document, table, write
+
 PREVIOUS_VAL_FRACTION = 0.1  # the previous trainer's held-out share (split seed 0)
 
 
@@ -46,6 +47,14 @@ def quality(model_dir: Path, episodes: list) -> dict:
             "open_loop_copy_last": float(np.mean(errors["copy_last_mse"]))}
 
 
+def markdown(rows: list[dict]) -> str:
+    cells = [{"task": r["task"], "model": f"{r['model']} ({r['dir']})", "episodes": r["episodes"],
+              "validation loss": f"{r['val_loss']:.1f}", "open-loop MSE": f"{r['open_loop_model']:.5f}",
+              "copy-last-frame MSE": f"{r['open_loop_copy_last']:.5f}",
+              "ratio": f"{r['open_loop_model'] / r['open_loop_copy_last']:.2f}"} for r in rows]
+    return document("World model before / after (episodes neither trained on)", table(cells))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", action="append", required=True, help="cup, fork (repeatable)")
@@ -61,17 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                          **quality(path, episodes)})
         rows[-1] |= {"steps": report["steps_run"], "best_step": report["best"]["step"], "stopped": report["stopped"]}
         shutil.copyfile(after / "validation_curve.png", RESULTS / f"world_model_curve_{task}.png")
-    lines = ["# World model before / after (episodes neither trained on)", "",
-             "| task | model | episodes | validation loss | open-loop MSE | copy-last-frame MSE | ratio |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        ratio = r["open_loop_model"] / r["open_loop_copy_last"]
-        lines.append(f"| {r['task']} | {r['model']} ({r['dir']}) | {r['episodes']} | {r['val_loss']:.1f} | "
-                     f"{r['open_loop_model']:.5f} | {r['open_loop_copy_last']:.5f} | {ratio:.2f} |")
-    markdown = "\n".join(lines) + "\n"
-    print(markdown)
-    (RESULTS / "world_model_quality.json").write_text(json.dumps(rows, indent=2))
-    (RESULTS / "world_model_quality.md").write_text(markdown)
+    write(RESULTS / "world_model_quality.json", rows, markdown(rows))
     return 0
 
 
