@@ -14,7 +14,7 @@ import os
 import time
 from pathlib import Path
 
-from service.cli import short_openmp_spins
+from cli.main import short_openmp_spins
 
 short_openmp_spins()  # before torch loads, as `forewarn serve` does
 

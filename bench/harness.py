@@ -103,7 +103,7 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
 
     def command(self) -> list[str]:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
+        cmd = [sys.executable, "-m", "cli.main", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
                "--port", str(self.port), "--server-id", self.server_id, "--log-format", "text"]
         if not self.zenoh:
             return [*cmd, "--no-zenoh"]

@@ -33,10 +33,10 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-# before torch loads: the short OpenMP spins `forewarn serve` uses (service.cli.short_openmp_spins);
+# before torch loads: the short OpenMP spins `forewarn serve` uses (cli.main.short_openmp_spins);
 # the LM runtime takes threads away from a decode while other processes are busy
 # (models.lm_runtime.CpuShare). The servers it starts inherit both.
-from service.cli import short_openmp_spins  # noqa: E402
+from cli.main import short_openmp_spins  # noqa: E402
 
 short_openmp_spins()
 

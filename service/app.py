@@ -31,11 +31,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from . import __version__, gates
+from .contract import Shapes, narrow
 from .engine import Engine, Job
 from .errors import Problem, error_item
 from .logging_setup import request_context
 from .metrics import Metrics
-from .request_schema import Shapes, narrow
 from .schemas import (
     REQUEST_ID_PATTERN,
     NarrateRequest,
@@ -235,7 +235,7 @@ def build_openapi(app: FastAPI) -> dict:
         schemas.update(js.pop("$defs", {}))
         schemas[model.__name__] = js
     settings, spec = app.state.settings, app.state.engine.spec
-    narrow(schemas, settings, Shapes.from_manifest(spec.manifest) if spec else Shapes.of_bundle_dir(settings.bundle))
+    narrow(schemas, settings, spec or Shapes.of_bundle_dir(settings.bundle))
     components["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer",
                                                 "description": "only when the server has an API key"}}
     app.openapi_schema = schema
@@ -321,9 +321,11 @@ async def verify(request: Request, engine: EngineDep, call: Annotated[ModelCall,
 
 
 def create_app(settings: Settings | None = None, bundle=None, engine: Engine | None = None,
-               bridge_factory: Callable | None = None) -> FastAPI:
-    """The HTTP app. Its lifespan loads settings.bundle (or uses `bundle`, already loaded) in a
-    background thread, warms the engine up, then starts the zenoh bridge when settings.zenoh is on."""
+               zenoh_transport: Callable | None = None) -> FastAPI:
+    """The HTTP transport. Its lifespan loads settings.bundle (or uses `bundle`, already loaded) in a
+    background thread and warms the engine up; then, when settings.zenoh is on, it opens the zenoh
+    transport beside it (`zenoh_transport(engine, settings)`, composed by service.server), whose
+    state /readyz reports."""
     settings = settings or Settings()
     engine = engine or Engine(settings)
 
@@ -355,9 +357,10 @@ def create_app(settings: Settings | None = None, bundle=None, engine: Engine | N
                 app.state.on_fatal(engine.error)
             return
         if settings.zenoh and engine.state == "ready":
-            from .zenoh_bridge import ZenohBridge
-
-            app.state.bridge = (bridge_factory or ZenohBridge)(engine, settings)
+            if zenoh_transport is None:
+                engine.fail("settings.zenoh is on but no zenoh transport was given (serve with service.server)")
+                return
+            app.state.bridge = zenoh_transport(engine, settings)
             app.state.bridge.start()
 
     # the routers' routes as the app's own (include_router would nest them, and app.routes lists paths)

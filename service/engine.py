@@ -20,9 +20,6 @@ from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass, field
 from typing import Any
 
-from models.steering import Decision
-
-from . import responses
 from .errors import DeadlineExceeded, ModelUnavailable, NotReady, Problem, QueueFull, ShuttingDown
 from .metrics import Metrics
 from .pipeline import Pipeline
@@ -73,7 +70,7 @@ class Engine:
             import torch
 
             torch.set_num_threads(self.settings.cpu_threads())
-            pipeline = Pipeline(bundle, self.settings)
+            pipeline = Pipeline(bundle, self.settings, self.metrics)
             if self.settings.warmup:
                 t0 = time.perf_counter()
                 pipeline.warm_up()
@@ -230,12 +227,10 @@ class Engine:
                 self._compute(live)
 
     def _compute(self, jobs: list[Job]) -> None:
-        start = time.perf_counter()
-        candidates = sum(j.cost for j in jobs)
         self.metrics.set_state(inflight=len(jobs))
-        self.metrics.observe_batch(len(jobs), candidates)
+        self.metrics.observe_batch(len(jobs), sum(j.cost for j in jobs))
         try:
-            results = self.pipeline.run([(j.endpoint, j.request) for j in jobs])
+            documents = self.pipeline.answer(jobs, started=time.perf_counter())
         except Exception as e:
             log.exception("batch of %d failed", len(jobs))
             if len(jobs) > 1:  # one request must not fail its batch-mates: run each alone
@@ -246,17 +241,5 @@ class Engine:
             return
         finally:
             self.metrics.set_state(inflight=0)
-        done = time.perf_counter()
-        for job, res in zip(jobs, results, strict=True):
-            timings = {"queue": (start - job.received) * 1000, **res.stage_ms, "total": (done - job.received) * 1000}
-            self.metrics.observe_job(timings)
-            if isinstance(res, Decision):
-                self.metrics.record_decision({
-                    "time": time.time(), "request_id": job.request_id, "transport": job.transport,
-                    "task": job.request.task[:200], "chosen": res.chosen, "abstain": res.abstain,
-                    "candidates": [{"narration": c.narration, "score": c.score, "p_success": c.p_success,
-                                    "size": len(c.members), "violated": c.violated} for c in res.candidates],
-                    "requirements": res.candidates[0].requirements if res.candidates else [],
-                    "timings_ms": timings})
-            self._finish(job, responses.document(job.request_id, res, job.request, timings, len(jobs), candidates,
-                                                 self.spec.bundle_id, self.settings))
+        for job, doc in zip(jobs, documents, strict=True):
+            self._finish(job, doc)

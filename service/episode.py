@@ -12,8 +12,7 @@ import hmac
 import json
 
 from .errors import error_item
-from .request_schema import is_blank
-from .schemas import Episode
+from .schemas import Episode, is_blank
 from .settings import Settings
 
 

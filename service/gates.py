@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import hmac
 
+from .contract import parse_request
 from .engine import Engine, Job
 from .errors import Problem
 from .info import service_info
 from .settings import Settings
-from .spec import parse_request
 
 
 def check_api_key(settings: Settings, credentials: str, where: str) -> None:

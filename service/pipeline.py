@@ -1,25 +1,29 @@
 """The models behind the service, for a batch of requests at once: the validated requests become
-models.steering queries, computed together by models.steering.run_batch."""
+models.steering queries, computed together by models.steering.run_batch, and each answer becomes its
+response document, its timings observed and, for a decision, its entry in the decision log."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from models.steering import Query, run_batch
+from models.steering import Decision, Query, run_batch
 
+from . import responses
+from .contract import ModelSpec
 from .episode import context
+from .metrics import Metrics
 from .schemas import NarrateRequest, Observation, SteerRequest, VerifyRequest
 from .settings import Settings
-from .spec import ModelSpec
 
 Request = SteerRequest | NarrateRequest | VerifyRequest
 
 
 class Pipeline:
-    def __init__(self, bundle, settings: Settings):
-        self.bundle, self.settings = bundle, settings
+    def __init__(self, bundle, settings: Settings, metrics: Metrics):
+        self.bundle, self.settings, self.metrics = bundle, settings, metrics
         self.options = settings.steer_options()
         self.spec = ModelSpec.from_bundle(bundle)
         self.device = bundle.world_model.device
@@ -40,6 +44,22 @@ class Pipeline:
         """[(endpoint, validated request)] -> one models.steering answer each (Decision, Narrated,
         Verified), with its stage times."""
         return run_batch(self.bundle, [self.query(e, r) for e, r in requests], self.options)
+
+    def answer(self, jobs: Sequence, started: float) -> list[dict]:
+        """The engine's jobs of one batch (begun at perf_counter `started`) -> their answer documents."""
+        results = self.run([(j.endpoint, j.request) for j in jobs])
+        done = time.perf_counter()
+        candidates = sum(j.cost for j in jobs)
+        documents = []
+        for job, res in zip(jobs, results, strict=True):
+            timings = {"queue": (started - job.received) * 1000, **res.stage_ms,
+                       "total": (done - job.received) * 1000}
+            self.metrics.observe_job(timings)
+            if isinstance(res, Decision):
+                self.metrics.record_decision(responses.decision_record(job, res, timings))
+            documents.append(responses.document(job.request_id, res, job.request, timings, len(jobs), candidates,
+                                                self.spec.bundle_id, self.settings))
+        return documents
 
     # ------------------------------------------------------------ warm-up
     def synthetic_request(self, n_plans: int, seed: int = 0, k: int | None = None) -> SteerRequest:

@@ -1,8 +1,11 @@
 """The answer documents of /steer, /narrate and /verify (and their zenoh queryables), built in one place
 from the models.steering answers; schemas.SteerResponse, NarrateResponse and VerifyResponse document
-their shape. Plain dicts, so that msgpack carries the arrays as binary."""
+their shape. Plain dicts, so that msgpack carries the arrays as binary. Also a decision's entry in the
+decision log that the dashboard reads (/decisions)."""
 
 from __future__ import annotations
+
+import time
 
 from models.steering import Candidate, Decision, Narrated, Verified
 
@@ -43,3 +46,13 @@ def document(request_id: str, result: Decision | Narrated | Verified, request, t
         doc["episode"] = episode.answered(request.episode, result, request.task, bundle_id, settings)
     return {**doc, "timings_ms": timings_ms, "batch": {"size": batch_size, "candidates": batch_candidates},
             "bundle": bundle_id}
+
+
+def decision_record(job, result: Decision, timings_ms: dict[str, float]) -> dict:
+    """A decision's entry in the decision log: what was asked, what was chosen, and why."""
+    return {"time": time.time(), "request_id": job.request_id, "transport": job.transport,
+            "task": job.request.task[:200], "chosen": result.chosen, "abstain": result.abstain,
+            "candidates": [{"narration": c.narration, "score": c.score, "p_success": c.p_success,
+                            "size": len(c.members), "violated": c.violated} for c in result.candidates],
+            "requirements": result.candidates[0].requirements if result.candidates else [],
+            "timings_ms": timings_ms}

@@ -27,7 +27,18 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from .errors import error_item, field_problem
-from .request_schema import is_blank
+
+# Whitespace as both readers of the schema count it: Python's str.isspace() (\x1c-\x1f and \x85 too)
+# and JSON Schema's ECMA \s (\ufeff too). A plain \S would let a schema-valid "\x1f" fail the server.
+WHITESPACE = "\t\n\v\f\r\x1c\x1d\x1e\x1f \x85\xa0\u1680" + "".join(map(chr, range(0x2000, 0x200b))) + \
+    "\u2028\u2029\u202f\u205f\u3000\ufeff"
+# a pattern is searched, not anchored: at least one character that is not whitespace
+NOT_BLANK = "[^" + "".join(f"\\u{ord(c):04x}" for c in WHITESPACE) + "]"
+
+
+def is_blank(text: str) -> bool:
+    return not text.strip(WHITESPACE)
+
 
 REQUEST_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
 

@@ -96,8 +96,8 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from .app import create_app
     from .logging_setup import configure
+    from .server import create_server
     from .settings import Settings
 
     overrides = {f: getattr(args, f) for f in Settings.model_fields if getattr(args, f, None) is not None}
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
               "`forewarn train-narrator`, or pass --bundle DIR / FOREWARN_BUNDLE.", file=sys.stderr)
         return 2
     configure(args.log_level, args.log_format)
-    app = create_app(settings)
+    app = create_server(settings)
     engine = app.state.engine
 
     class Server(uvicorn.Server):

@@ -5,6 +5,7 @@ the LM stages, and the verifier's task sensitivity (training.sensitivity)."""
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -59,43 +60,6 @@ def paper_reports(verifier: LocalVerifier, n: int, seed: int, calibrate: str = "
             for name in PAPER_TASKS}
 
 
-def sim_choice_items(data: Path, n: int, seed: int, k_range: tuple[int, int] = (2, 6)) -> dict[str, list]:
-    """Per shipped sim spec of the dataset's task: choice items whose candidates are real ground-truth
-    narrations of the dataset's segments, labelled by the spec's success rule. A candidate is
-    acceptable when the rule is not already false on the fields known after its phase (a good pick
-    still needs a good place); place-phase candidates come from episodes whose pick was acceptable,
-    as at the second steering point of an episode."""
-    import random
-
-    from sim.spec import shipped_specs
-    from training.corpus.items import ChoiceItem
-    from training.data import dataset_info, load_episodes
-
-    task = (dataset_info(data).get("env_args") or {}).get("task", "")
-    segments = [(ep.name, seg) for ep in load_episodes(data) for seg in ep.segments]
-    out = {}
-    for spec in shipped_specs(task):
-        rng = random.Random(f"sim-{spec.name}-{seed}")
-        ok = {(name, seg["start"]): spec.evaluate(seg["outcome"]) is not False for name, seg in segments}
-        first_ok = {name for name, seg in segments if seg["start"] == 0 and ok[(name, 0)]}
-        by_phase: dict[str, list] = {}
-        for name, seg in segments:
-            if seg["start"] == 0 or name in first_ok:
-                by_phase.setdefault(seg["phase"], []).append((seg, ok[(name, seg["start"])]))
-        items = []
-        for _ in range(100 * n):
-            if len(items) == n:
-                break
-            pool = by_phase[rng.choice(sorted(by_phase))]
-            cands = rng.sample(pool, min(rng.randint(*k_range), len(pool)))
-            good = [i for i, (_, accepted) in enumerate(cands) if accepted]
-            if good and len(good) < len(cands) and len({c["narration"] for c, _ in cands}) == len(cands):
-                items.append(ChoiceItem(spec.description, [c["narration"] for c, _ in cands], good, spec.split,
-                                        spec.name))
-        out[spec.name] = items
-    return out
-
-
 def _load_verifier(args) -> LocalVerifier:
     """The bundle's verifier, or a verifier adapter on a backbone, or the bare backbone."""
     from models.backbone import load_backbone
@@ -113,7 +77,9 @@ def _load_verifier(args) -> LocalVerifier:
     return LocalVerifier(lm, VerifierSpec("verifier"))
 
 
-def run_choice(args) -> dict:
+def run_choice(args, sim_sets: dict[str, list] | None = None) -> dict:
+    """Choice and judge accuracy on the corpus's seen and unseen items and the paper's tasks, and on
+    `sim_sets` (name -> choice items) where given."""
     from training.corpus.items import choice_items, judge_items
 
     verifier = _load_verifier(args)
@@ -127,12 +93,11 @@ def run_choice(args) -> dict:
         out[key]["paper"] = paper_reports(verifier, max(10, args.n // 4), args.seed, calibrate or None, method)
         print(f"{key:11s} seen {out[key]['seen']['accuracy']:.3f}  unseen {out[key]['unseen']['accuracy']:.3f}  "
               + "  ".join(f"{k} {v['accuracy']:.2f}" for k, v in out[key]["paper"].items()), flush=True)
-    if args.data:  # real ground-truth narrations of a sim dataset, labelled by the shipped task specs
-        sim_items = sim_choice_items(args.data, max(10, args.n // 2), args.seed)
+    if sim_sets:
         for key in args.variants:
             method, _, calibrate = key.partition(":")
             out[key]["sim"] = {name: choice_report(verifier, items, calibrate or None, method=method)
-                               for name, items in sim_items.items()}
+                               for name, items in sim_sets.items()}
             print(f"{key:11s} sim narrations: " + "  ".join(f"{k} {v['accuracy']:.2f} (n={v['n']})"
                                                            for k, v in out[key]["sim"].items()), flush=True)
     out["judge_accuracy"] = {split: judge_report(verifier, list(judge_items(split, args.n, args.seed + 2000)))
@@ -277,12 +242,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         s.add_argument("--json", type=Path, help="also write the results here (and a .md table beside it)")
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, sim_sets: dict[str, list] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     from training import requirements_eval, sensitivity
 
-    runs = {"choice": run_choice, "latency": run_latency, "narration": run_narration, "ceiling": run_ceiling,
+    runs = {"choice": functools.partial(run_choice, sim_sets=sim_sets), "latency": run_latency,
+            "narration": run_narration, "ceiling": run_ceiling,
             "sensitivity": sensitivity.run,
             "requirements": requirements_eval.run}
     try:

@@ -31,7 +31,7 @@ from websockets.asyncio.server import Request, Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
 from models.options import DEFAULT_K
-from service.spec import ModelSpec
+from service.contract import ModelSpec
 
 from .keymap import PRESETS, KeyMap, KeyMapError
 from .steering import open_target

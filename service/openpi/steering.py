@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from service.spec import ModelSpec
+from service.contract import ModelSpec
 
 
 class SteeringTimeout(Exception):
@@ -75,9 +75,9 @@ class Remote:
             self.client.wait_for_servers(1, timeout_s)
         info = self.client.info()
         obs, act, latent = info["observation"], info["action"], info["latent"]
-        self.expects = ModelSpec(info["bundle"]["id"], tuple(obs["cameras"]), int(obs["image_shape"][0]),
-                                 int(obs["proprio_dim"]), int(act["dim"]), int(act["horizon"]),
-                                 int(latent["n_states"]), int(latent["dim"]))
+        self.expects = ModelSpec(tuple(obs["cameras"]), int(obs["image_shape"][0]), int(obs["proprio_dim"]),
+                                 int(act["horizon"]), int(act["dim"]), bundle_id=info["bundle"]["id"],
+                                 n_latents=int(latent["n_states"]), latent_dim=int(latent["dim"]))
         self.name = target
 
     async def steer(self, task: str, observation: dict, plans: np.ndarray, k: int, deadline_ms: float,

@@ -22,14 +22,14 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 
 
 class LiveService:
-    """uvicorn serving service.app.create_app(settings) on settings.port in a thread; `client` talks to it
+    """uvicorn serving service.app.create_server(settings) on settings.port in a thread; `client` talks to it
     over real HTTP."""
 
     def __init__(self, settings):
-        from service.app import create_app
+        from service.server import create_server
 
         self.settings, self.port = settings, settings.port
-        self.app = create_app(settings)
+        self.app = create_server(settings)
         self.server = ThreadServer(self.app, settings.port)
         self.url = self.server.url
         auth = {"Authorization": f"Bearer {settings.api_key.get_secret_value()}"} if settings.api_key else {}

@@ -364,3 +364,14 @@ def test_promql_check_rejects_unknown_metrics_labels_and_values(exported_metrics
                 'histogram_quantile(0.9, sum by (stage) (rate(forewarn_stage_seconds_bucket[5m])))'):  # no le
         with pytest.raises(AssertionError):
             check_promql(bad, exported_metrics, "bad")
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_the_image_copies_every_package_the_project_installs(dockerfile):
+    """`pip install -e .` in the image finds only what was copied: a package left out (the `forewarn`
+    command's own, say) would install and then fail at its first import."""
+    import tomllib
+
+    include = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    copied = {src for op, arg in dockerfile_instructions(dockerfile) if op == "COPY" for src in arg.split()[:-1]}
+    assert {pattern.rstrip("*") for pattern in include} <= copied

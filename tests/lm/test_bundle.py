@@ -95,8 +95,8 @@ def test_merging_the_narrator_for_serving_keeps_its_narrations(tiny_bundle):
 def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp_path):
     from safetensors.torch import load_file, save_file
 
+    from cli.main import main as forewarn
     from models.verifiers.local import META_FILE
-    from service.cli import main as forewarn
 
     manifest = json.loads((tiny_bundle / MANIFEST).read_text())
     adapter = tmp_path / "verifier"
@@ -124,8 +124,8 @@ def test_set_verifier_swaps_the_verifier_and_keeps_the_narrator(tiny_bundle, tmp
 def test_set_narrator_swaps_the_narrator_and_keeps_the_verifier(tiny_bundle, tmp_path):
     from safetensors.torch import load_file, save_file
 
+    from cli.main import main as forewarn
     from models.projector import LatentProjector
-    from service.cli import main as forewarn
 
     narrated = shutil.copytree(tiny_bundle, tmp_path / "narrated")  # another narrator, with a readout token
     old = Bundle.load(tiny_bundle, device="cpu")
@@ -166,7 +166,7 @@ def test_set_narrator_swaps_the_narrator_and_keeps_the_verifier(tiny_bundle, tmp
 def test_half_stores_float16_at_about_half_the_size_and_keeps_the_outputs(tiny_bundle, tmp_path):
     from safetensors import safe_open
 
-    from service.cli import main as forewarn
+    from cli.main import main as forewarn
 
     out = tmp_path / "half"
     assert forewarn(["bundle", "half", "--bundle", str(tiny_bundle), "--out", str(out)]) == 0

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from bench.harness import ServerProcess
+from cli.main import main as forewarn
 from models.bundle import BACKBONE_DIR, Bundle
-from service.cli import main as forewarn
 from tests.lm.lerobot_layout import write_lerobot
 
 NARRATIONS = ["The robot grasps the mug by its handle and lifts it.",
@@ -106,7 +106,7 @@ def test_the_work_directory_is_never_the_bundle_it_writes(dataset, tiny_bundle, 
     moves aside, and a --work inside --out stops before anything is done."""
     from pathlib import Path
 
-    from training.bundle_cli import work_dir
+    from cli.bundle import work_dir
 
     monkeypatch.chdir(tmp_path)
     assert work_dir(Path("bundles/arm"), None) == Path("runs/arm")

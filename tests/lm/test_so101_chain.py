@@ -13,11 +13,11 @@ import sys
 import pytest
 
 from bench.harness import ServerProcess
+from cli.main import main as forewarn
 from examples.so101 import record, run
 from examples.so101.outcomes import DESCRIPTIONS, NARRATIONS, TRAINING_TASK
 from examples.so101.policy import HORIZON
 from models.bundle import BACKBONE_DIR, Bundle
-from service.cli import main as forewarn
 
 STEPS = 2 * HORIZON  # two decisions an episode
 EPISODES = 3  # one each for train, validation and test

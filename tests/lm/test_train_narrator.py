@@ -290,11 +290,11 @@ def test_the_standardised_training_projector_folds_into_the_same_plain_projector
     torch.testing.assert_close(folded(latents), proj(latents), rtol=1e-4, atol=1e-4)
 
 
-def test_sim_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
+def test_spec_choice_items_label_real_narrations_with_the_shipped_specs(dataset):
+    from sim.choice_items import spec_choice_items
     from sim.spec import shipped_specs
-    from training.evaluate import sim_choice_items
 
-    items = sim_choice_items(dataset, n=6, seed=0)
+    items = spec_choice_items(dataset, n=6, seed=0)
     assert set(items) == {s.name for s in shipped_specs("cup")}
     handle, rim = {NARR["handle_lift"]}, {NARR["rim_lift"]}
     accepted = {"cup_serve": handle, "cup_oily_handle": rim, "cup_drink_soon": handle, "cup_dentist": handle,

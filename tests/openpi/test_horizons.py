@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from service.cli import main as forewarn
+from cli.main import main as forewarn
 from tests.lm.lerobot_layout import write_lerobot
 from tests.lm.test_bundle_build import NARRATIONS, build_args
 from tests.openpi.policies import Chunks, libero_observation

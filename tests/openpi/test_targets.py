@@ -20,13 +20,13 @@ from tests.openpi.policies import Chunks, libero_observation
 def service(tiny_dir):
     """`forewarn serve`'s app over the tiny bundle: HTTP and zenoh, never abstaining."""
     from models.bundle import Bundle
-    from service.app import create_app
+    from service.server import create_server
     from service.settings import Settings
 
     zport = free_port()
     settings = Settings(zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"], zenoh_multicast_scouting=False,
                         torch_threads=1, abstain_threshold=0.0, server_id="openpi-test", narration_tokens=8)
-    server = ThreadServer(create_app(settings, bundle=Bundle.load(tiny_dir, device="cpu"))).start()
+    server = ThreadServer(create_server(settings, bundle=Bundle.load(tiny_dir, device="cpu"))).start()
     server.zenoh_endpoint = f"tcp/127.0.0.1:{zport}"
     yield server
     server.stop()
@@ -51,7 +51,7 @@ def test_steering_against_a_running_forewarn_serve(service, servers, transport, 
 def test_the_command_serves_an_openpi_robot_and_stops_on_sigterm(tiny_dir, servers, rng):
     upstream = servers.upstream(Chunks(), {"policy": "chunks"})
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "openpi-proxy", "--upstream", upstream.url,
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", "openpi-proxy", "--upstream", upstream.url,
                              "--steer", f"bundle:{tiny_dir}", "--samples", "4", "--k", "2", "--deadline-ms",
                              "60000", "--host", "127.0.0.1", "--port", str(port), "--task", "serve the cup"],
                             cwd=REPO, env={**os.environ, "FOREWARN_API_KEY": "k"}, stdout=subprocess.PIPE,
@@ -71,7 +71,7 @@ def test_the_command_serves_an_openpi_robot_and_stops_on_sigterm(tiny_dir, serve
 
 
 def test_the_command_names_a_bad_key_map_or_an_unreachable_target_and_exits_2(tiny_dir, capsys):
-    from service.cli import main as forewarn
+    from cli.main import main as forewarn
 
     assert forewarn(["openpi-proxy", "--upstream", "ws://127.0.0.1:9", "--steer", f"bundle:{tiny_dir}",
                      "--keymap", "no_such_preset"]) == 2

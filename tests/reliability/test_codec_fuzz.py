@@ -1,6 +1,6 @@
 """A bounded hypothesis fuzz run of the wire codec (forewarn_wire.codec) and of the whole request
 parser behind it: values round-trip through msgpack and JSON; arbitrary or mutated bytes either decode
-or raise CodecError, and through service.spec.parse_request they end as a Problem (a 4xx), never as
+or raise CodecError, and through service.contract.parse_request they end as a Problem (a 4xx), never as
 any other exception (which the service would answer with a 500)."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from service.contract import ModelSpec, parse_request
 from service.errors import Problem
 from service.settings import Settings
-from service.spec import ModelSpec, parse_request
 from tests.reliability.conftest import SERVER_SETTINGS
 
 pytestmark = pytest.mark.timeout(120)

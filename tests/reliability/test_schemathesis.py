@@ -34,7 +34,7 @@ from schemathesis.checks import (
 )
 from schemathesis.config import SchemathesisConfig
 
-from service.request_schema import NOT_BLANK, is_blank
+from service.schemas import NOT_BLANK, is_blank
 from tests.reliability import st_hooks  # registers the msgpack codec and the episode signing
 from tests.reliability.conftest import API_KEY, AUTH, REPO, SMALL_SETTINGS
 from tests.reliability.test_corpus import PROBLEM_FIELDS

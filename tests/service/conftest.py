@@ -51,9 +51,9 @@ def serve_app():
 @pytest.fixture(scope="session")
 def make_server(bundle, serve_app):
     """Start an app over the shared bundle with test settings (+ overrides)."""
-    from service.app import create_app
+    from service.server import create_server
 
-    return lambda **overrides: serve_app(create_app(service_settings(**overrides), bundle=bundle))
+    return lambda **overrides: serve_app(create_server(service_settings(**overrides), bundle=bundle))
 
 
 @pytest.fixture(scope="session")

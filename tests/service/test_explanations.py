@@ -14,7 +14,7 @@ from forewarn_wire import codec
 
 from bench.harness import free_port
 from models.bundle import make_tiny_bundle
-from service.app import create_app
+from service.server import create_server
 from tests.service.conftest import service_settings
 from training.sensitivity import sim_texts
 
@@ -35,7 +35,7 @@ def explaining(tmp_path_factory, serve_app):
         "kind": "cross_encoder", "choice_method": "judge",
         "dir": str(REPO / "bundles" / "fork" / "verifier_cross_encoder")})
     zport = free_port()
-    srv = serve_app(create_app(service_settings(zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"],
+    srv = serve_app(create_server(service_settings(zenoh=True, zenoh_listen=[f"tcp/127.0.0.1:{zport}"],
                                                 server_id="explainer"), bundle=bundle))
     srv.zenoh_endpoint = f"tcp/127.0.0.1:{zport}"
     return srv

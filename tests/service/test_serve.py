@@ -27,7 +27,7 @@ def _env() -> dict:
 
 
 def test_openapi_yaml_matches_the_app():
-    from service.openapi_cmd import render
+    from cli.openapi import render
 
     assert (REPO / "openapi.yaml").read_text() == render(), "openapi.yaml drifted: run `make openapi`"
 
@@ -73,7 +73,7 @@ def test_draining_server_answers_503_and_finishes_in_flight_work(make_server, rn
 def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free_port):
     port, zport = free_port(), free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--bundle", str(bundle.path), "--host", "127.0.0.1",
+        [sys.executable, "-m", "cli.main", "serve", "--bundle", str(bundle.path), "--host", "127.0.0.1",
          "--port", str(port), "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--no-multicast", "--torch-threads", "1",
          "--server-id", "proc-1"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
@@ -108,7 +108,7 @@ def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free
 @pytest.mark.parametrize("args, message", [(["--bundle", "/nonexistent/bundle"], "no bundle at"),
                                            (["--server-id", "a/b"], "server_id")])
 def test_serve_refuses_a_missing_bundle_or_bad_settings(args, message, capsys):
-    from service.cli import main
+    from cli.main import main
 
     assert main(["serve", "--no-zenoh", *args]) == 2
     assert message in capsys.readouterr().err
@@ -148,7 +148,7 @@ def test_default_torch_threads_share_the_usable_cores_among_replicas(tmp_path):
 
 
 def test_the_forewarn_command_keeps_openmp_spins_short_unless_told_otherwise():
-    code = "import os, service.cli as c; c.short_openmp_spins(); print(os.environ['GOMP_SPINCOUNT'])"
+    code = "import os, cli.main as c; c.short_openmp_spins(); print(os.environ['GOMP_SPINCOUNT'])"
     env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
     for given, expected in ((None, "10000"), ("0", "0")):
         run_env = env if given is None else {**env, "GOMP_SPINCOUNT": given}

@@ -16,7 +16,7 @@ from forewarn_client import Client, ServerError
 from forewarn_wire import codec
 from forewarn_wire.zenoh_session import read_result_attachment, zenoh_config
 
-from service.app import create_app
+from service.server import create_server
 from service.zenoh_bridge import ZenohBridge
 from tests.service.conftest import service_settings
 
@@ -277,7 +277,7 @@ def test_readyz_is_503_until_the_zenoh_bridge_is_open(bundle, serve_app, free_po
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = service_settings(zenoh=True, zenoh_mode="client", zenoh_connect=[endpoint], zenoh_listen=[],
                                 zenoh_retry_s=0.3, server_id="late-router")
-    srv = serve_app(create_app(settings, bundle=bundle), probe="/healthz")
+    srv = serve_app(create_server(settings, bundle=bundle), probe="/healthz")
     end = time.monotonic() + 60
     while srv.engine.state != "ready" and time.monotonic() < end:
         time.sleep(0.05)

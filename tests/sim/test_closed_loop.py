@@ -7,7 +7,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from service.cli import main as forewarn
+from cli.main import main as forewarn
 from sim.closed_loop import BaseChooser, OracleChooser, evaluate, wilson_interval
 from sim.policy import BasePolicy, parse_weights
 from sim.spec import load_spec

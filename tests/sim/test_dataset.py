@@ -85,7 +85,7 @@ def test_bad_generation_arguments_are_refused(tmp_path):
 
 
 def test_render_draws_an_episode_of_a_dataset_file(cup_file, tmp_path, capsys):
-    from service.cli import main as forewarn
+    from cli.main import main as forewarn
 
     out = tmp_path / "demo1.png"
     assert forewarn(["sim", "render", "--from", str(cup_file[0]), "--episode", "1", "--out", str(out)]) == 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bench.harness import ServerProcess
-from service.cli import main as forewarn
+from cli.main import main as forewarn
 from sim.closed_loop import ServiceChooser, make_chooser
 from sim.policy import BasePolicy
 from sim.spec import load_spec

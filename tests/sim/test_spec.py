@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from service.cli import main as forewarn
+from cli.main import main as forewarn
 from sim.spec import SpecError, load_spec, parse_spec, shipped_specs
 
 PAPER = {

@@ -4,8 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
+from cli.main import main as forewarn
 from models.world_model import WorldModel
-from service.cli import main as forewarn
 from training.data import DataFileError, WindowSampler, dataset_splits, load_episodes
 from training.train_world_model import train
 

@@ -1,6 +1,7 @@
-"""The `forewarn` command. Each subcommand lives beside the code it drives and registers itself;
-modules are imported lazily so that `forewarn --help` stays fast and a missing optional part only
-breaks its own subcommand."""
+"""The `forewarn` command. Each subcommand is a module with `add_arguments(parser)` and `run(args)`:
+a training step's own module, or one of this package where a command composes several layers. Modules
+are imported lazily so that `forewarn --help` stays fast and a missing optional part only breaks its
+own subcommand."""
 
 from __future__ import annotations
 
@@ -16,12 +17,12 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train-verifier": ("training.train_verifier", "LoRA-tune the choose/judge verifier on the procedural corpus"),
     "train-task-verifier": ("training.train_task_verifier",
                             "train a cross-encoder verifier on contrasting tasks (the task decides its answer)"),
-    "bundle": ("training.bundle_cli", "build a bundle from a dataset, or change one (verifier, float16 storage)"),
-    "eval": ("training.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
-    "sim": ("sim.cli", "simulated tabletop world: generate, evaluate, render"),
+    "bundle": ("cli.bundle", "build a bundle from a dataset, or change one (verifier, float16 storage)"),
+    "eval": ("cli.evaluate", "evaluate a bundle (narration accuracy, choice accuracy)"),
+    "sim": ("cli.sim", "simulated tabletop world: generate, evaluate, render"),
     "serve": ("service.serve", "serve a bundle over HTTP and zenoh"),
     "openpi-proxy": ("service.openpi.proxy", "steer an openpi robot: a proxy in front of its openpi policy server"),
-    "openapi": ("service.openapi_cmd", "print the OpenAPI document of the HTTP app as YAML"),
+    "openapi": ("cli.openapi", "print the OpenAPI document of the HTTP app as YAML"),
 }
 
 

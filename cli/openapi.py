@@ -11,8 +11,8 @@ import yaml
 
 
 def render() -> str:
-    from .app import create_app
-    from .settings import Settings
+    from service.app import create_app
+    from service.settings import Settings
 
     app = create_app(Settings(zenoh=False, server_id="openapi"))
     return yaml.safe_dump(app.openapi(), sort_keys=False, allow_unicode=True, width=100)
