@@ -41,7 +41,8 @@ from models.backbone import (
     serving_dtype,
     sha256_file,
 )
-from models.lm_runtime import LatentLM, portable_adapter_config
+from models.lm_runtime import LatentLM
+from models.lora import portable_adapter_config
 from models.narrator import Narrator
 from models.settings import ModelSettings
 from models.verifiers import Verifier, VerifierContext, VerifierSpec, VerifierSpecError, build_verifier

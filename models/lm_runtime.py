@@ -14,13 +14,13 @@ Three things make serving cheaper without changing any output:
 - prefix KV cache: the key/values of a shared prompt prefix (the narration prompt's system turn, say)
   are kept after their first computation and reused while the weights and the active adapter are the
   same (any in-place change of a parameter, e.g. an optimiser step, invalidates them);
-- speculative greedy decoding: a DraftTable of what the LM itself decoded before (narrations repeat
-  their canonical phrasings) proposes the next tokens of each row; one forward reads the model's own
-  argmax after every drafted token, keeps the drafted tokens up to the first disagreement and then the
-  model's token. Every emitted token is the argmax after exactly the tokens before it, as in plain
-  greedy decoding; a wrong draft costs compute, never a different answer. The first draft rides along
-  with the prompt, so a narration the table knows takes one forward, and finished rows leave the
-  batch;
+- speculative greedy decoding: a DraftTable (models/speculative.py) of what the LM itself decoded
+  before (narrations repeat their canonical phrasings) proposes the next tokens of each row; one
+  forward reads the model's own argmax after every drafted token, keeps the drafted tokens up to the
+  first disagreement and then the model's token. Every emitted token is the argmax after exactly the
+  tokens before it, as in plain greedy decoding; a wrong draft costs compute, never a different
+  answer. The first draft rides along with the prompt, so a narration the table knows takes one
+  forward, and finished rows leave the batch;
 - label scores of a repeated call: label_logprobs() remembers its last few answers under the same
   key as the prefix cache plus the exact prompts, so a second pass over the same prompts (a steer
   decision that chooses by judging, then judges) costs nothing."""
@@ -28,14 +28,10 @@ Three things make serving cheaper without changing any output:
 from __future__ import annotations
 
 import contextlib
-import json
-import os
 import shutil
-import threading
-import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -43,9 +39,11 @@ import torch.nn as nn
 from safetensors.torch import load_file, save_file
 from transformers import DynamicCache
 
+from models.cpu_load import CpuShare
+from models.lora import LoraSettings, portable_adapter_config
 from models.projector import LatentProjector
+from models.speculative import DraftTable
 
-LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 LATENT_MARK = "<|latents|>"  # stands in the prompt text where the soft tokens go
 
 DEFAULT_PROMPTS = {
@@ -58,177 +56,12 @@ DEFAULT_PROMPTS = {
 }
 
 
-@dataclass(frozen=True)
-class LoraSettings:
-    r: int = 8
-    alpha: int = 32
-    dropout: float = 0.05
-    targets: tuple[str, ...] = LORA_TARGETS
-    first_layer: int = 0  # adapt layers first_layer.. only: backward then stops there (cheaper on a CPU)
-
-    def peft_config(self, num_layers: int, random_init: bool = False):
-        from peft import LoraConfig
-
-        layers = list(range(self.first_layer, num_layers)) if self.first_layer else None
-        return LoraConfig(r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout,
-                          target_modules=list(self.targets), task_type="CAUSAL_LM",
-                          layers_to_transform=layers, init_lora_weights=not random_init)
-
-    @classmethod
-    def from_peft(cls, cfg) -> LoraSettings:
-        layers = cfg.layers_to_transform
-        return cls(cfg.r, cfg.lora_alpha, cfg.lora_dropout, tuple(sorted(cfg.target_modules)),
-                   min(layers) if layers else 0)
-
-    def to_json(self) -> dict:
-        return {**asdict(self), "targets": list(self.targets)}
-
-
 def _common_prefix_len(seqs: Sequence[Sequence[int]]) -> int:
     first, n = seqs[0], min(len(s) for s in seqs)
     for i in range(n):
         if any(s[i] != first[i] for s in seqs):
             return i
     return n
-
-
-def portable_adapter_config(adapter_dir: Path) -> None:
-    """peft records the backbone's local directory in adapter_config.json; keep only its name, so a
-    bundle names no path of the machine it was trained on (loading passes the backbone itself)."""
-    path = Path(adapter_dir) / "adapter_config.json"
-    cfg = json.loads(path.read_text())
-    if cfg.get("base_model_name_or_path"):
-        cfg["base_model_name_or_path"] = Path(cfg["base_model_name_or_path"]).name
-    path.write_text(json.dumps(cfg, indent=2))
-
-
-class DraftTable:
-    """Token sequences an LM decoded, as an n-gram index that drafts continuations for speculative
-    greedy decoding: the next token after the longest (up to max_n) matching suffix of what a row has
-    so far (at least two tokens of it, START included), chained. START stands before every sequence,
-    so openings are drafted too. Holds at most `capacity` distinct sequences (the oldest are forgotten
-    first). Drafts only decide how much work a decode does, never what it returns; where they are
-    mostly rejected (an LM that does not repeat itself) they shrink to `low_draft` tokens, so that
-    checking them costs little."""
-
-    START = -1
-
-    def __init__(self, max_n: int = 8, capacity: int = 1024, min_n: int = 2, low_draft: int = 2):
-        self.max_n, self.capacity, self.min_n, self.low_draft = max_n, capacity, min_n, low_draft
-        self._next: dict[tuple[int, ...], dict[int, int]] = {}  # n-gram -> {next token: count}
-        self._seqs: OrderedDict[tuple[int, ...], None] = OrderedDict()
-        self._lock = threading.Lock()
-        self.drafted = self.accepted = 0  # drafted tokens checked, and how many were right (recent)
-
-    @property
-    def acceptance(self) -> float:
-        return self.accepted / self.drafted if self.drafted else 1.0
-
-    def record(self, drafted: int, accepted: int) -> None:
-        with self._lock:
-            self.drafted += drafted
-            self.accepted += accepted
-            if self.drafted > 4096:  # recent behaviour counts
-                self.drafted, self.accepted = self.drafted // 2, self.accepted // 2
-
-    def __len__(self) -> int:
-        return len(self._seqs)
-
-    def _grams(self, seq: tuple[int, ...]):
-        for end in range(1, len(seq)):
-            for n in range(1, min(self.max_n, end) + 1):
-                yield seq[end - n:end], seq[end]
-
-    def add(self, tokens: Sequence[int]) -> None:
-        seq = (self.START, *tokens)
-        with self._lock:
-            if seq in self._seqs:
-                self._seqs.move_to_end(seq)
-                return
-            self._seqs[seq] = None
-            for gram, nxt in self._grams(seq):
-                counts = self._next.setdefault(gram, {})
-                counts[nxt] = counts.get(nxt, 0) + 1
-            while len(self._seqs) > self.capacity:
-                old, _ = self._seqs.popitem(last=False)
-                for gram, nxt in self._grams(old):
-                    counts = self._next[gram]
-                    counts[nxt] -= 1
-                    if not counts[nxt]:
-                        del counts[nxt]
-                    if not counts:
-                        del self._next[gram]
-
-    def draft(self, generated: Sequence[int], k: int) -> list[int]:
-        """Up to k tokens likely to follow `generated` (empty when nothing matches)."""
-        ctx, out = [self.START, *generated], []
-        if self.drafted >= 256 and self.acceptance < 0.2:
-            k = min(k, self.low_draft)
-        with self._lock:
-            while len(out) < k:
-                for n in range(min(self.max_n, len(ctx)), min(self.min_n, len(ctx)) - 1, -1):
-                    counts = self._next.get(tuple(ctx[-n:]))
-                    if counts:
-                        nxt = max(counts, key=counts.__getitem__)
-                        break
-                else:
-                    break
-                out.append(nxt)
-                ctx.append(nxt)
-        return out
-
-
-def _busy_seconds(cpus: set[int]) -> float | None:
-    """Seconds the given CPUs spent busy (any process) since boot, from /proc/stat; None elsewhere."""
-    try:
-        with open("/proc/stat") as f:
-            lines = [line.split() for line in f if line.startswith("cpu") and line[3:4].isdigit()]
-    except OSError:
-        return None
-    hz = os.sysconf("SC_CLK_TCK")
-    busy = 0
-    for name, *fields in lines:
-        if int(name[3:]) in cpus:
-            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in fields[:8])
-            busy += user + nice + system + irq + softirq + steal
-    return busy / hz
-
-
-class CpuShare:
-    """How many cores a CPU decode may use now: its thread cap, or fewer while other processes keep
-    cores busy. With the cores taken by another job, a second torch thread waits on the first one
-    instead of working and a decode runs several times slower than with one thread (measured on the
-    2-core machine beside a 2-thread job: narrate 2.7 s at 2 threads, 1.7 s at 1; alone, 0.8 s at
-    2). Other processes' use is the CPUs' busy time (/proc/stat, the CPUs this process may run on)
-    less this process's own, since the previous look."""
-
-    def __init__(self, min_window_s: float = 0.2):
-        self.min_window_s = min_window_s
-        try:
-            self.cpus = set(os.sched_getaffinity(0))
-        except AttributeError:  # not Linux
-            self.cpus = set(range(os.cpu_count() or 1))
-        self._last: tuple[float, float, float] | None = None
-        self._free = float(len(self.cpus))
-
-    def free_cores(self) -> float:
-        """Cores not used by other processes over the window since the previous look (all of them at
-        the first look, or where /proc/stat cannot be read)."""
-        busy = _busy_seconds(self.cpus)
-        if busy is None:
-            return self._free
-        now, own = time.monotonic(), time.process_time()
-        if self._last is not None and now - self._last[0] >= self.min_window_s:
-            wall, busy0, own0 = now - self._last[0], self._last[1], self._last[2]
-            others = max(0.0, (busy - busy0) - (own - own0)) / wall
-            self._free = max(0.0, len(self.cpus) - others)
-        if self._last is None or now - self._last[0] >= self.min_window_s:
-            self._last = (now, busy, own)
-        return self._free
-
-    def threads(self, cap: int) -> int:
-        """cap while the cores are free; one per free core (at least one) while others are busy."""
-        return max(1, min(cap, int(self.free_cores() + 0.25)))
 
 
 @dataclass

@@ -31,7 +31,8 @@ from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, PRECISIONS, bf16_steps, load_backbone, sha256_file
 from models.bundle import Bundle
-from models.lm_runtime import LatentLM, LoraSettings
+from models.lm_runtime import LatentLM
+from models.lora import LoraSettings
 from models.narrator import Narrator
 from models.projector import LatentProjector
 from models.verifiers import CHOICE_METHODS, VerifierSpec

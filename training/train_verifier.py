@@ -20,7 +20,8 @@ import torch
 from tqdm import tqdm
 
 from models.backbone import DEFAULT_BACKBONE, load_backbone
-from models.lm_runtime import LatentLM, LoraSettings
+from models.lm_runtime import LatentLM
+from models.lora import LoraSettings
 from models.verifiers import VerifierSpec
 from models.verifiers.local import META_FILE, LocalVerifier
 from training.corpus.items import choice_items, judge_items

@@ -9,8 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-import models.lm_runtime as runtime
-from models.lm_runtime import CpuShare, DraftTable, LatentLM
+import models.cpu_load as cpu_load
+from models.cpu_load import CpuShare
+from models.lm_runtime import LatentLM
+from models.speculative import DraftTable
 
 CUP = Path(__file__).resolve().parents[2] / "bundles" / "cup"
 
@@ -219,8 +221,8 @@ class _Clock:
 
 def test_cpu_share_counts_the_cores_other_processes_keep_busy(monkeypatch):
     clock, busy = _Clock(), {"s": 0.0}
-    monkeypatch.setattr(runtime, "time", clock)
-    monkeypatch.setattr(runtime, "_busy_seconds", lambda cpus: busy["s"])
+    monkeypatch.setattr(cpu_load, "time", clock)
+    monkeypatch.setattr(cpu_load, "_busy_seconds", lambda cpus: busy["s"])
     share = CpuShare()
     share.cpus = {0, 1}
     assert share.threads(2) == 2  # the first look: nothing known, all cores
