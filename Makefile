@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: install test lint serve demo openapi bench clean
+.PHONY: install test lint serve demo openapi results bench clean
 
 $(STAMP): pyproject.toml clients/python/pyproject.toml
 	python3 -m venv $(VENV)
@@ -51,6 +51,10 @@ demo: $(STAMP)
 
 openapi: $(STAMP)
 	$(VENV)/bin/forewarn openapi > openapi.yaml
+
+# docs/results.md from bench/results (tests/architecture/test_results_doc.py fails when it is stale)
+results: $(STAMP)
+	$(PY) -m bench.results_doc
 
 bench: $(STAMP)
 	$(PY) -m bench.world_model
