@@ -408,7 +408,7 @@ components:
       - proprio
       title: Observation
       type: object
-    ReturnFlags:
+    SteerReturnFlags:
       additionalProperties: false
       properties:
         plans:
@@ -421,7 +421,16 @@ components:
           description: include each candidate's latent states [16, D]
           title: Latents
           type: boolean
-      title: ReturnFlags
+        narrations:
+          default: false
+          description: 'decode every candidate''s narration with the narrator''s LM and judge that text.
+            Without it, a bundle whose narrator has a readout answers from what decides the choice: each
+            candidate is narrated by its likeliest outcome and its p_success is its chance of fulfilling
+            the task over the outcomes it foresees (nothing decoded; several times faster on a CPU). Bundles
+            without a readout always decode.'
+          title: Narrations
+          type: boolean
+      title: SteerReturnFlags
       type: object
     SteerRequest:
       additionalProperties: false
@@ -487,12 +496,27 @@ components:
           description: 'the episode so far: send {} to start one, then the episode of each answer with
             the next request (after executing its chosen plan); leave it out for a decision on its own'
         return:
-          $ref: '#/components/schemas/ReturnFlags'
+          $ref: '#/components/schemas/SteerReturnFlags'
       required:
       - task
       - observation
       - plans
       title: SteerRequest
+      type: object
+    ReturnFlags:
+      additionalProperties: false
+      properties:
+        plans:
+          default: true
+          description: include each candidate's plan
+          title: Plans
+          type: boolean
+        latents:
+          default: false
+          description: include each candidate's latent states [16, D]
+          title: Latents
+          type: boolean
+      title: ReturnFlags
       type: object
     NarrateRequest:
       additionalProperties: false

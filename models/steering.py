@@ -3,6 +3,13 @@ latent future with the world model, narrate it, choose the mode that fits the ta
 mode (abstain when none is judged acceptable). With a readout narrator, the choice weighs every
 outcome the readout foresees for a mode by how well the verifier judges it to fulfil the task.
 
+With a readout narrator and outcome weighing, a steer query is answered from what decides: each
+mode's class posterior and the verifier's verdict on each class's outcome narration (remembered per
+task), so nothing is decoded and no mode's text is judged. A mode is narrated by its likeliest
+outcome; its p_success is its chance of fulfilling the task over the outcomes it foresees, and that is
+what abstention reads. A query with `decode` asks for every mode's narration decoded by the LM and
+judged as text, as the narrate endpoint does.
+
 In an episode of several plans (a query's `history`: the narrations of the steps executed so far), each
 candidate is judged after that history (a verifier that reads histories: the cross-encoder), and with a
 bundle progress table (progress.json) the choice also weighs how far each candidate brings the task
@@ -50,6 +57,7 @@ class Query:
     k: int | None = None
     history: Sequence[str] | None = None  # steer in an episode: its executed steps' narrations (None: no episode)
     reached: float = 0.0  # the progress the episode's last step reached
+    decode: bool = False  # steer: decode and judge every mode's narration, even where the readout decides
 
     def __post_init__(self):
         if self.kind not in QUERY_KINDS:
@@ -174,17 +182,19 @@ Judged = tuple[str, tuple[str, ...]]  # (task, the episode's steps so far)
 
 
 def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[Judged], outcomes: Sequence[str],
-                        threshold: float) -> dict[Judged, torch.Tensor]:
-    """{(task, history): [C] p_success of each outcome narration under the task, after the history}; one
-    judged before is remembered (least recently used first out), so a repeated task costs no verifier
-    work, and an episode's step costs one pass over the classes."""
+                        threshold: float) -> dict[Judged, Checked]:
+    """{(task, history): the check of each outcome narration under the task, after the history (p_success
+    [C], the requirement each violates)}; one judged before is remembered (least recently used first
+    out), so a repeated task costs no verifier work, and an episode's step costs one pass over the
+    classes."""
     key = {t: (t, tuple(outcomes), threshold) for t in tasks}
     with _FULFILMENT_LOCK:
         memo = _FULFILMENT.setdefault(verifier, OrderedDict())
         found = {t: memo[key[t]] for t in tasks if key[t] in memo}
     todo = [t for t in dict.fromkeys(tasks) if t not in found]
     judged = _check(verifier, [(t, list(outcomes)) for t, _ in todo], threshold, [h for _, h in todo]) if todo else []
-    found.update((t, c.p_success.float()) for t, c in zip(todo, judged, strict=True))
+    found.update((t, Checked(c.requirements, c.p_success.float().cpu(), c.violated))
+                 for t, c in zip(todo, judged, strict=True))
     with _FULFILMENT_LOCK:
         for t, p in found.items():
             memo[key[t]] = p
@@ -204,7 +214,7 @@ def _expected_fulfilment(posterior: torch.Tensor, fulfils: torch.Tensor) -> torc
     """[K] each candidate's chance of fulfilling the task over the outcomes its readout foresees: the
     class posterior weighted by each class narration's p_success. The narration names the likeliest
     outcome only; a rim grasp narrated as a handle lift at 0.6 is a worse choice than one at 0.99."""
-    return posterior @ fulfils.cpu()
+    return posterior @ fulfils
 
 
 def _progress_choice(posterior: torch.Tensor, fulfils: torch.Tensor, progress: torch.Tensor, reached: float,
@@ -212,7 +222,7 @@ def _progress_choice(posterior: torch.Tensor, fulfils: torch.Tensor, progress: t
     """[K] choice probabilities in an episode: each candidate's expected progress past `reached` over the
     outcomes it foresees that fit (a fitting stall counts STALL_WEIGHT), among the acceptable candidates
     when there are any."""
-    gain = fulfils.cpu() * ((progress - reached).clamp(min=0) + STALL_WEIGHT)
+    gain = fulfils * ((progress - reached).clamp(min=0) + STALL_WEIGHT)
     value = posterior @ gain
     if any(ok):
         value = value * torch.tensor(ok, dtype=value.dtype)
@@ -240,10 +250,11 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     steer = [i for i in range(n) if queries[i].kind == "steer"]
     weigh = bool(steer) and options.weigh_outcomes and bundle.verifier.choice_from_judge
     outcomes = bundle.narrator.outcome_narrations(options.narration_tokens) if weigh else []
-    # in an episode, with a progress table, a candidate is read from its readout alone: narrated by its
-    # likeliest outcome class (nothing decoded), judged by the posterior over the classes' verdicts after
-    # the history, and the one that brings the task furthest is chosen
-    by_progress = {i for i in steer if queries[i].history is not None and bundle.progress is not None and outcomes}
+    # read from the readout alone: narrated by the likeliest outcome class (nothing decoded), judged by the
+    # posterior over the classes' verdicts (after the history); in an episode with a progress table, the
+    # candidate that brings the task furthest is chosen
+    readout = {i for i in steer if outcomes and not queries[i].decode}
+    by_progress = {i for i in readout if queries[i].history is not None and bundle.progress is not None}
 
     latents: list[torch.Tensor | None] = [None] * n
     narrations: list[list[str] | None] = [None] * n
@@ -254,13 +265,13 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
                           bundle.lm.n_latents, options.chunk)
         t_wm = _ms(t0)
         t0 = time.perf_counter()
-        decoded = [i for i in imagined if i not in by_progress]
+        decoded = [i for i in imagined if i not in readout]
         flat = _narrate(bundle, torch.cat([futures[imagined.index(i)] for i in decoded]), options) if decoded else []
         t_narrate = _ms(t0)
         offset = 0
         for i, lat in zip(imagined, futures, strict=True):
             latents[i] = lat
-            if i in by_progress:
+            if i in readout:
                 posterior[i] = _posterior(bundle, lat)
                 narrations[i] = [outcomes[c] for c in posterior[i].argmax(-1).tolist()]
             else:
@@ -271,31 +282,32 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
             narrations[i] = list(q.narrations)
 
     t0 = time.perf_counter()
-    judged = [i for i in range(n) if queries[i].kind in ("steer", "verify")]
-    history = {i: tuple(queries[i].history or ()) for i in judged}
+    judged = [i for i in range(n) if queries[i].kind in ("steer", "verify") and i not in readout]
+    history = {i: tuple(queries[i].history or ()) for i in range(n) if queries[i].kind in ("steer", "verify")}
     checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
                                        options.abstain_threshold, [history[i] for i in judged]), strict=True))
                if judged else {})
     fulfils = _outcome_fulfilment(bundle.verifier, [(queries[i].task, history[i]) for i in steer], outcomes,
                                   options.abstain_threshold) if outcomes else {}
+    classes = {i: fulfils[(queries[i].task, history[i])] for i in steer} if fulfils else {}
     p_success = {i: c.p_success for i, c in checked.items()}
     for i in steer:
         if fulfils and i not in posterior:
             posterior[i] = _posterior(bundle, latents[i])
-        if i in by_progress:  # the readout's chance of fulfilling the task after the history
-            p_success[i] = _expected_fulfilment(posterior[i], fulfils[(queries[i].task, history[i])])
+        if i in readout:  # the readout's chance of fulfilling the task (after the history)
+            p_success[i] = _expected_fulfilment(posterior[i], classes[i].p_success)
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision
-        scores = {i: _progress_choice(posterior[i], fulfils[(queries[i].task, history[i])], bundle.progress,
-                                      queries[i].reached, (p_success[i] >= options.abstain_threshold).tolist())
+        scores = {i: _progress_choice(posterior[i], classes[i].p_success, bundle.progress, queries[i].reached,
+                                      (p_success[i] >= options.abstain_threshold).tolist())
                   if i in by_progress else
-                  choice_from_judgement(_expected_fulfilment(posterior[i], fulfils[(queries[i].task, history[i])])
+                  choice_from_judgement(_expected_fulfilment(posterior[i], classes[i].p_success)
                                         if fulfils else p_success[i]) for i in steer}
     else:
         items = [(queries[i].task, narrations[i]) for i in steer]
         calibrate = bundle.verifier_spec.calibration_for([len(c) for _, c in items], options.calibration)
         scores = dict(zip(steer, bundle.verifier.choose_many(items, calibrate=calibrate), strict=True)) if steer else {}
     t_verify = _ms(t0)
-    for i in judged:
+    for i in history:
         stage[i]["verify"] = t_verify
 
     threshold = options.abstain_threshold
@@ -304,12 +316,17 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
         if q.kind == "narrate":
             out.append(Narrated(narrations[i], list(latents[i].numpy()), stage[i]))
             continue
-        p, checks, violated = p_success[i].float().tolist(), list(checked[i].requirements), checked[i].violated
+        p = p_success[i].float().tolist()
+        if i in readout:  # judged by the readout: a failing candidate names what its likeliest outcome breaks
+            likeliest = posterior[i].argmax(-1).tolist()
+            checks = list(classes[i].requirements)
+            violated = [(classes[i].violated[c] or q.task.strip()) if x < threshold else None
+                        for x, c in zip(p, likeliest, strict=True)]
+        else:
+            checks, violated = list(checked[i].requirements), checked[i].violated
         if q.kind == "steer":
             score = scores[i].float().numpy()
             progress = (posterior[i] @ bundle.progress).tolist() if i in by_progress else [None] * len(cands[i])
-            if i in by_progress:  # judged by the readout: a failing candidate names what its likeliest outcome breaks
-                violated = [(v or q.task.strip()) if x < threshold else None for x, v in zip(p, violated, strict=True)]
             candidates = [Candidate(cands[i][c], members[i][c], narrations[i][c], float(score[c]), p[c],
                                     p[c] >= threshold, latents[i][c].numpy(), checks, violated[c], progress[c])
                           for c in range(len(cands[i]))]

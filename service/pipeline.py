@@ -38,7 +38,8 @@ class Pipeline:
         return Query(endpoint, getattr(req, "task", None),
                      None if obs is None else {"images": obs.images, "proprio": obs.proprio},
                      getattr(req, "plans", None), getattr(req, "narrations", None),
-                     (req.k or self.settings.default_k) if endpoint == "steer" else None, history, reached)
+                     (req.k or self.settings.default_k) if endpoint == "steer" else None, history, reached,
+                     decode=endpoint == "steer" and req.return_.narrations)
 
     def run(self, requests: Sequence[tuple[str, Request]]) -> list:
         """[(endpoint, validated request)] -> one models.steering answer each (Decision, Narrated,

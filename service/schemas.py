@@ -126,6 +126,15 @@ class ReturnFlags(_Strict):
     latents: StrictBool = Field(False, description="include each candidate's latent states [16, D]")
 
 
+class SteerReturnFlags(ReturnFlags):
+    narrations: StrictBool = Field(
+        False, description="decode every candidate's narration with the narrator's LM and judge that text. "
+        "Without it, a bundle whose narrator has a readout answers from what decides the choice: each "
+        "candidate is narrated by its likeliest outcome and its p_success is its chance of fulfilling the "
+        "task over the outcomes it foresees (nothing decoded; several times faster on a CPU). Bundles "
+        "without a readout always decode.")
+
+
 class _Request(_Strict):
     deadline_ms: float | None = Field(None, gt=0, allow_inf_nan=False,
                                       description="answer within this many ms or get 504")
@@ -186,7 +195,7 @@ class SteerRequest(_Task):
     k: Annotated[StrictInt, Field(ge=1), BeforeValidator(_integral)] | None = Field(
         None, description="number of modes (default in /info)")
     episode: Episode | None = Field(None, description=EPISODE_DOC)
-    return_: ReturnFlags = Field(default_factory=ReturnFlags, alias="return")
+    return_: SteerReturnFlags = Field(default_factory=SteerReturnFlags, alias="return")
 
 
 class NarrateRequest(_Request):
