@@ -92,8 +92,10 @@ class ServerProcess:
     environment variables (`settings={"queue_size": 8}`)."""
 
     def __init__(self, bundle: Path, *, server_id: str = "load", zenoh: bool = False, zenoh_mode: str = "peer",
-                 zenoh_connect: tuple[str, ...] = (), settings: dict | None = None, log_dir: Path | None = None):
-        self.bundle, self.server_id = Path(bundle), server_id
+                 zenoh_connect: tuple[str, ...] = (), settings: dict | None = None, log_dir: Path | None = None,
+                 source: Path = REPO):
+        """`source`: the source tree it runs from (another commit's, unpacked, for a side-by-side bench)."""
+        self.bundle, self.server_id, self.source = REPO / bundle, server_id, Path(source)
         self.port, self.zenoh_port = free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}" if zenoh and zenoh_mode != "client" else None
@@ -103,7 +105,9 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
 
     def command(self) -> list[str]:
-        cmd = [sys.executable, "-m", "cli.main", "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
+        # the command's module moved to cli/ (older trees have service/cli.py)
+        module = "cli.main" if (self.source / "cli" / "main.py").is_file() else "service.cli"
+        cmd = [sys.executable, "-m", module, "serve", "--bundle", str(self.bundle), "--host", "127.0.0.1",
                "--port", str(self.port), "--server-id", self.server_id, "--log-format", "text"]
         if not self.zenoh:
             return [*cmd, "--no-zenoh"]
@@ -115,10 +119,12 @@ class ServerProcess:
 
     def start(self) -> ServerProcess:
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+        if self.source != REPO:  # its own packages and client before the installed ones
+            env["PYTHONPATH"] = os.pathsep.join([str(self.source), str(self.source / "clients" / "python")])
         env.update({f"FOREWARN_{k.upper()}": v if isinstance(v, str) else json.dumps(v)
                     for k, v in self.settings.items()})
         with open(self.log_path, "ab") as log:  # the child keeps its own copy of the descriptor
-            self.proc = subprocess.Popen(self.command(), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+            self.proc = subprocess.Popen(self.command(), cwd=self.source, env=env, stdout=log, stderr=subprocess.STDOUT,
                                          preexec_fn=_die_with_parent)
         return self
 

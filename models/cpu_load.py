@@ -1,10 +1,13 @@
-"""How busy this machine's CPUs are with other processes (from /proc/stat), so that a CPU decode can
-use fewer torch threads beside another job."""
+"""How busy this machine's CPUs are with other processes (from /proc/stat), so that a decision (or a
+CPU decode) can use fewer torch threads beside another job."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+
+import torch
 
 
 def _busy_seconds(cpus: set[int]) -> float | None:
@@ -24,7 +27,7 @@ def _busy_seconds(cpus: set[int]) -> float | None:
 
 
 class CpuShare:
-    """How many cores a CPU decode may use now: its thread cap, or fewer while other processes keep
+    """How many cores a CPU computation may use now: its thread cap, or fewer while other processes keep
     cores busy. With the cores taken by another job, a second torch thread waits on the first one
     instead of working and a decode runs several times slower than with one thread (measured on the
     2-core machine beside a 2-thread job: narrate 2.7 s at 2 threads, 1.7 s at 1; alone, 0.8 s at
@@ -58,3 +61,18 @@ class CpuShare:
     def threads(self, cap: int) -> int:
         """cap while the cores are free; one per free core (at least one) while others are busy."""
         return max(1, min(cap, int(self.free_cores() + 0.25)))
+
+    @contextlib.contextmanager
+    def torch_threads(self):
+        """torch's threads cut to threads(cap) for the block, where cap is torch's count, given back
+        after it."""
+        cap = torch.get_num_threads()
+        use = self.threads(cap) if cap > 1 else cap
+        if use == cap:
+            yield
+            return
+        torch.set_num_threads(use)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(cap)

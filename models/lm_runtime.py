@@ -318,18 +318,9 @@ class LatentLM(nn.Module):
         with self._decode_threads():
             return self._greedy(seqs, latents, latent_starts, max_new_tokens, projected)
 
-    @contextlib.contextmanager
     def _decode_threads(self):
-        cap = torch.get_num_threads()
-        use = self.cpu_share.threads(cap) if self.adaptive_threads and self.device.type == "cpu" and cap > 1 else cap
-        if use == cap:
-            yield
-            return
-        torch.set_num_threads(use)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(cap)
+        adaptive = self.adaptive_threads and self.device.type == "cpu"
+        return self.cpu_share.torch_threads() if adaptive else contextlib.nullcontext()
 
     def _greedy(self, seqs, latents, latent_starts, max_new_tokens: int, projected: bool) -> list[str]:
         table = self.memory.drafts.setdefault(self._active, DraftTable()) if self.speculative else None

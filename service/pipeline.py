@@ -4,11 +4,13 @@ response document, its timings observed and, for a decision, its entry in the de
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
+from models.cpu_load import CpuShare
 from models.steering import Decision, Query, run_batch
 
 from . import responses
@@ -27,6 +29,9 @@ class Pipeline:
         self.options = settings.steer_options()
         self.spec = ModelSpec.from_bundle(bundle)
         self.device = bundle.world_model.device
+        # beside another busy process, a batch on all of torch's threads waits on the thread that lost its
+        # core: on a CPU it runs on the cores the others leave free
+        self.cpu_share = CpuShare() if self.device.type == "cpu" else None
 
     def calibration(self, ks: Sequence[int]) -> str:
         """The choice calibration for requests of these candidate counts (the setting, else the bundle's)."""
@@ -44,7 +49,8 @@ class Pipeline:
     def run(self, requests: Sequence[tuple[str, Request]]) -> list:
         """[(endpoint, validated request)] -> one models.steering answer each (Decision, Narrated,
         Verified), with its stage times."""
-        return run_batch(self.bundle, [self.query(e, r) for e, r in requests], self.options)
+        with self.cpu_share.torch_threads() if self.cpu_share else contextlib.nullcontext():
+            return run_batch(self.bundle, [self.query(e, r) for e, r in requests], self.options)
 
     def answer(self, jobs: Sequence, started: float) -> list[dict]:
         """The engine's jobs of one batch (begun at perf_counter `started`) -> their answer documents."""

@@ -242,7 +242,7 @@ def test_a_decode_beside_busy_cores_uses_fewer_threads_and_gives_them_back(tiny)
     latents = torch.randn(3, lm.n_latents, lm.latent_dim) * 3
     reference = plain_narrations(narrator, latents, 6)
 
-    class Busy:
+    class Busy(CpuShare):  # other processes hold every core but one
         def threads(self, cap):
             return 1
 
@@ -259,3 +259,18 @@ def test_a_decode_beside_busy_cores_uses_fewer_threads_and_gives_them_back(tiny)
         hook.remove()
         torch.set_num_threads(before)
     assert seen and set(seen) == {1}
+
+
+def test_a_busy_machine_cuts_torch_threads_for_the_block_and_gives_them_back():
+    class Busy(CpuShare):
+        def threads(self, cap):
+            return 1
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with Busy().torch_threads():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
