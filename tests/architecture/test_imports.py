@@ -76,26 +76,8 @@ def test_the_walk_sees_the_project_imports():
 
 
 def test_no_import_circle():
-    g = graph()
-    state: dict[str, str] = {}
-    stack: list[str] = []
-    circles = []
-
-    def visit(node: str) -> None:
-        state[node] = "open"
-        stack.append(node)
-        for nxt in sorted(g[node]):
-            if state.get(nxt) == "open":
-                circles.append(stack[stack.index(nxt):] + [nxt])
-            elif nxt not in state:
-                visit(nxt)
-        stack.pop()
-        state[node] = "done"
-
-    for node in sorted(g):
-        if node not in state:
-            visit(node)
-    assert circles == [], "import circles: " + "; ".join(" -> ".join(c) for c in circles)
+    found = cycles(graph())
+    assert found == [], "import circles: " + "; ".join(" -> ".join(c) for c in found)
 
 
 def package_graph() -> dict[str, set[str]]:
