@@ -262,7 +262,7 @@ def markdown(result: dict) -> str:
     scores = [{"features": feats, "model": model,
                **{title: f"{m[k]['mean']:.3f} +- {m[k]['std']:.3f}" for k, title in metrics.items()}}
               for feats, per_model in cv["results"].items() for model, m in per_model.items()]
-    flips = [{"perturbation": name, "reruns": r["reruns"], "flip rate": f"{r['flip_rate']:.3f}",
+    flips = [{"perturbation": name, "replays": r["reruns"], "flip rate": f"{r['flip_rate']:.3f}",
               "episodes with a flip": f"{r['episodes_with_a_flip']:.3f}",
               "flipped to": ", ".join(f"{k} {v}" for k, v in r["flipped_to"].items()) or "-"}
              for name, r in ch["rates"].items()]
@@ -283,7 +283,7 @@ def markdown(result: dict) -> str:
         f"Unperturbed replays from the snapshot with the same outcome: {ch['replays_identical']}/"
         f"{ch['episodes']}. plan_xy moves every step of the plan in xy by the distance in a random direction; "
         f"fork_along_axis slides the held fork along its own axis by it at the start ({DIRECTIONS} draws "
-        f"each). If outcomes were independent draws at the bounce rate, reruns would flip "
+        f"each). If outcomes were independent draws at the bounce rate, replays would flip "
         f"{ch['coin_flip_rate']:.3f} of the time.",
         table(flips), "## Conclusion", result["conclusion"])
 
@@ -305,8 +305,8 @@ def conclusion(result: dict) -> str:
     return (f"A bounce-out is {verdict}: the best classifier ({model}, {feats}) reaches AUC {auc['mean']:.2f} "
             f"+- {auc['std']:.2f} (chance 0.5; bounce rate {cv['bounce_rate']:.2f}), leaning on {lead}. "
             f"A {DELTAS_M[0] * 1000:g} mm change of the plan or of the fork's place in the grip flips up to "
-            f"{small:.2f} of reruns (independent draws would flip {ch['coin_flip_rate']:.2f}) and flips at least "
-            f"one of {2 * DIRECTIONS} reruns in {round(ch['episodes_flipped_by_smallest'] * ch['episodes'])} of "
+            f"{small:.2f} of replays (independent draws would flip {ch['coin_flip_rate']:.2f}) and flips at least "
+            f"one of {2 * DIRECTIONS} replays in {round(ch['episodes_flipped_by_smallest'] * ch['episodes'])} of "
             f"{ch['episodes']} high releases: for those the outcome is chance at any resolution a plan or a "
             "camera has.")
 

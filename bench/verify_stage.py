@@ -80,9 +80,13 @@ def summary(times: dict) -> dict:
     return out
 
 
+BASELINE = "baseline: whole, judged"  # how the tables name TODAY's rows: the fixed stage timed beside the readings
+
+
 def markdown(result: dict) -> str:
-    rows = [{"reading": reading, "narrations": kind, "requests": s["requests"], "median ms": f"{s['median_ms']:.1f}",
-             "p95 ms": f"{s['p95_ms']:.1f}", "median vs today": f"{s['vs_today']:.2f}x"}
+    rows = [{"reading": BASELINE if reading == TODAY else reading, "narrations": kind, "requests": s["requests"],
+             "median ms": f"{s['median_ms']:.1f}", "p95 ms": f"{s['p95_ms']:.1f}",
+             "median vs baseline": f"{s['vs_today']:.2f}x"}
             for reading, kinds in result["readings"].items() for kind, s in kinds.items()]
     return document(f"Verify stage, K={result['k']}, {result['threads']} torch thread(s), {result['source']}",
                     table(rows), level=3)

@@ -23,7 +23,8 @@ REQUEST = REPO / "examples" / "requests" / "steer_cup.json"
 # what a sentence about the work's own history looks like; the software's documents describe what it does
 PROCESS_WORDS = (r"\bnot met\b", r"\brerun\b", r"\bre-?seal", r"\bthis session\b", r"\btoday'?s?\b",
                  r"\bwas not traced\b", r"\bnot traced\b", r"\bwe tried\b", r"\bissue\b", r"\bthe previous\b")
-USER_DOCS = ("README.md", "docs/deployment.md", "docs/security.md", "docs/openpi.md", "docs/your-robot.md")
+USER_DOCS = ("README.md", "docs/deployment.md", "docs/security.md", "docs/openpi.md", "docs/your-robot.md",
+             "docs/results.md")  # results.md: built from bench/results by `make results`
 
 
 def section(title: str) -> str:
