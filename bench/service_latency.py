@@ -35,7 +35,7 @@ from pathlib import Path
 
 # before torch loads: the short OpenMP spins `forewarn serve` uses (cli.main.short_openmp_spins);
 # the LM runtime takes threads away from a decode while other processes are busy
-# (models.lm_runtime.CpuShare). The servers it starts inherit both.
+# (models.cpu_load.CpuShare). The servers it starts inherit both.
 from cli.main import short_openmp_spins  # noqa: E402
 
 short_openmp_spins()
