@@ -30,9 +30,11 @@ from bench.harness import REPO, ServerProcess, load_bundle
 from bench.results import RESULTS, add_arguments, document, table, write
 from bench.service_latency import competing_load, fixed_requests, measure_throughput, stats
 from service.metrics import STAGES
+from service.settings import usable_cores
 
 CODE = ("cli", "clients", "models", "service", "sim", "training", "pyproject.toml")  # what a server runs from
-SETTINGS = {"default_deadline_ms": 3_600_000, "max_deadline_ms": 3_600_000}
+# `forewarn serve`'s defaults (the harness would pin one torch thread), with the deadlines lifted
+SETTINGS = {"torch_threads": usable_cores(), "default_deadline_ms": 3_600_000, "max_deadline_ms": 3_600_000}
 
 
 def unpack(rev: str, into: Path) -> Path:
@@ -82,6 +84,8 @@ def main() -> int:
     parser.add_argument("--baseline", required=True, help="the commit to compare with (e.g. the last release)")
     add_arguments(parser, bundle=REPO / "bundles" / "cup", requests=100, name=None)
     parser.add_argument("--load-requests", type=int, default=30, help="requests measured beside the competing job")
+    parser.add_argument("--decoded-requests", type=int, default=30,
+                        help="requests this tree also answers with every narration decoded (return.narrations)")
     parser.add_argument("--load-threads", type=int, default=2, help="threads the competing job keeps busy")
     parser.add_argument("--concurrency", type=int, default=16, help="concurrent clients of the throughput run")
     args = parser.parse_args()
@@ -93,7 +97,8 @@ def main() -> int:
                          check=True).stdout.strip()
     print(f"{len(requests)} requests ({origin}); baseline {rev} against this tree; {cpu_name()}", flush=True)
     result: dict = {"bundle": str(args.bundle.relative_to(REPO) if args.bundle.is_relative_to(REPO) else args.bundle),
-                    "requests": origin, "baseline": rev, "cpu": cpu_name(), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                    "requests": origin, "baseline": rev, "cpu": cpu_name(), "torch_threads": SETTINGS["torch_threads"],
+                    "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     with tempfile.TemporaryDirectory(prefix="forewarn-baseline-") as tmp:
         servers = {"baseline": ServerProcess(args.bundle, server_id="baseline", settings=SETTINGS,
                                              source=unpack(rev, Path(tmp))),
@@ -113,6 +118,11 @@ def main() -> int:
                                       "server_ms": {s: statistics.median(d["timings_ms"][s] for _, d in runs)
                                                     for s in STAGES}}
                                for name, runs in quiet.items()}
+            print(f"  this tree with every narration decoded, x{args.decoded_requests} ...", flush=True)
+            asked = [{**body, "return": {"narrations": True}} for body in requests[:args.decoded_requests]]
+            decoded = side_by_side({"new": clients["new"]}, asked)["new"]
+            result["decoded"] = {"end_to_end_ms": stats([ms for ms, _ in decoded]), **agreement(
+                [d for _, d in quiet["new"][:len(decoded)]], [d for _, d in decoded])}
             print(f"  beside a job busy on {args.load_threads} threads ...", flush=True)
             with competing_load(args.load_threads):
                 loaded = side_by_side(clients, requests[:args.load_requests])
@@ -151,7 +161,10 @@ def markdown(r: dict) -> str:
          "new / baseline": ratio("median")},
         {"": "msgpack /steer p95 (ms)", "baseline": f"{q['baseline']['end_to_end_ms']['p95']:.0f}",
          "new": f"{q['new']['end_to_end_ms']['p95']:.0f}",
-         "new / baseline": ratio("p95")}]
+         "new / baseline": ratio("p95")},
+        {"": f"new with every narration decoded (`return.narrations`), p50 / p95 (ms), {r['decoded']['requests']} "
+             "requests", "new": f"{r['decoded']['end_to_end_ms']['median']:.0f} / "
+                                f"{r['decoded']['end_to_end_ms']['p95']:.0f}"}]
     for name in ("baseline", "new"):
         u = load[name]
         rows.append({"": f"{name}: p50 beside a {u['load_threads']}-thread job (ms) / its quiet p50",
@@ -169,11 +182,15 @@ def markdown(r: dict) -> str:
     n = agree["requests"]
     return document(
         f"Decision speed: this tree against {r['baseline']} ({r['bundle']})",
-        f"{r['cpu']}; {r['requests']}; N=100 plans -> K=6 at `forewarn serve`'s defaults; {r['time']}.",
+        f"{r['cpu']}; {r['requests']}; N=100 plans -> K=6 at `forewarn serve`'s defaults ({r['torch_threads']} "
+        f"torch threads); {r['time']}.",
         table(rows), "Server stage medians (ms), quiet and beside the job:", table(stages),
         f"On the same {n} requests: the same chosen plan {agree['same_chosen_plan']}/{n}, the same abstention "
         f"{agree['same_abstention']}/{n} (abstained: baseline {agree['abstained']['baseline']}, new "
-        f"{agree['abstained']['new']}), the same narration of the chosen plan {agree['same_chosen_narration']}/{n}.")
+        f"{agree['abstained']['new']}), the same narration of the chosen plan {agree['same_chosen_narration']}/{n}. "
+        f"With every narration decoded, this tree chose the same plan as without on "
+        f"{r['decoded']['same_chosen_plan']}/{r['decoded']['requests']} and abstained alike on "
+        f"{r['decoded']['same_abstention']}/{r['decoded']['requests']}.")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,9 @@ LINK = "../bench/results"  # the results folder as seen from docs/
 
 # (title, file-name patterns) in the document's order; a result goes to the first group that matches it
 GROUPS = (
-    ("Service latency and load", ("service-*", "bundle_latency_*", "episode_latency*", "load*", "capacity_*")),
-    ("Cup and Fork steering", ("paper_tables_*", "scene_shift_*")),
+    ("Service latency and load", ("decision_speed_*", "service-*", "bundle_latency_*", "episode_latency*", "load*",
+                                  "capacity_*")),
+    ("Cup and Fork steering", ("paper_tables_*", "closed_loop_*", "scene_shift_*")),
     ("Narration", ("narration_*", "ceiling_*", "bounce_predictability*")),
     ("Requirements", ("requirements_*",)),
     ("Sensitivity", ("sensitivity_*",)),
