@@ -181,27 +181,52 @@ FULFILMENT_TASKS = 256  # tasks remembered per verifier: a robot repeats its tas
 Judged = tuple[str, tuple[str, ...]]  # (task, the episode's steps so far)
 
 
-def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[Judged], outcomes: Sequence[str],
-                        threshold: float) -> dict[Judged, Checked]:
+# the share of each candidate's class posterior whose classes get a verdict: a class left out holds
+# under 1 - COVERAGE of every candidate's mass, so reading it as 0 moves no p_success by more than 0.01
+COVERAGE = 0.99
+
+
+def _likely_classes(posterior: torch.Tensor, coverage: float = COVERAGE) -> set[int]:
+    """The classes that, likeliest first, make up `coverage` of some candidate's posterior [K, C]."""
+    p, order = posterior.sort(-1, descending=True)
+    before = p.cumsum(-1) - p  # each class's preceding mass: a class is kept while the mass before it falls short
+    return set(order[before < coverage].tolist())
+
+
+def _outcome_fulfilment(verifier: Verifier, tasks: Sequence[Judged], outcomes: Sequence[str], threshold: float,
+                        wanted: Mapping[Judged, set[int]] | None = None) -> dict[Judged, Checked]:
     """{(task, history): the check of each outcome narration under the task, after the history (p_success
-    [C], the requirement each violates)}; one judged before is remembered (least recently used first
-    out), so a repeated task costs no verifier work, and an episode's step costs one pass over the
-    classes."""
+    [C], the requirement each violates)}. Only the classes in wanted[(task, history)] (every class when
+    not given) need a verdict, and those judged before are remembered (least recently used first out):
+    a repeated task costs no verifier work, an episode's step one pass over the classes its candidates
+    may reach. A class never judged reads p_success 0."""
+    n = len(outcomes)
     key = {t: (t, tuple(outcomes), threshold) for t in tasks}
     with _FULFILMENT_LOCK:
         memo = _FULFILMENT.setdefault(verifier, OrderedDict())
-        found = {t: memo[key[t]] for t in tasks if key[t] in memo}
-    todo = [t for t in dict.fromkeys(tasks) if t not in found]
-    judged = _check(verifier, [(t, list(outcomes)) for t, _ in todo], threshold, [h for _, h in todo]) if todo else []
-    found.update((t, Checked(c.requirements, c.p_success.float().cpu(), c.violated))
-                 for t, c in zip(todo, judged, strict=True))
+        known = {t: memo.get(key[t]) for t in dict.fromkeys(tasks)}
+    todo = {}
+    for t, k in known.items():
+        have = set() if k is None else set(torch.nonzero(~k.p_success.isnan()).flatten().tolist())
+        if missing := sorted((set(range(n)) if wanted is None else wanted[t]) - have):
+            todo[t] = missing
+    judged = _check(verifier, [(task, [outcomes[c] for c in cs]) for (task, _), cs in todo.items()], threshold,
+                    [history for _, history in todo]) if todo else []
+    for (t, classes), c in zip(todo.items(), judged, strict=True):
+        old = known[t]
+        p = old.p_success.clone() if old else torch.full((n,), float("nan"))
+        violated = list(old.violated) if old else [None] * n
+        p[classes] = c.p_success.float().cpu()
+        for cls, v in zip(classes, c.violated, strict=True):
+            violated[cls] = v
+        known[t] = Checked(c.requirements, p, violated)
     with _FULFILMENT_LOCK:
-        for t, p in found.items():
-            memo[key[t]] = p
+        for t, k in known.items():
+            memo[key[t]] = k
             memo.move_to_end(key[t])
         while len(memo) > FULFILMENT_TASKS:
             memo.popitem(last=False)
-    return found
+    return {t: Checked(k.requirements, k.p_success.nan_to_num(0.0), k.violated) for t, k in known.items()}
 
 
 def _posterior(bundle: Bundle, latents: torch.Tensor) -> torch.Tensor:
@@ -287,13 +312,16 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     checked = (dict(zip(judged, _check(bundle.verifier, [(queries[i].task, narrations[i]) for i in judged],
                                        options.abstain_threshold, [history[i] for i in judged]), strict=True))
                if judged else {})
+    wanted: dict[Judged, set[int]] = {}
+    for i in steer if outcomes else ():
+        if i not in posterior:
+            posterior[i] = _posterior(bundle, latents[i])
+        wanted.setdefault((queries[i].task, history[i]), set()).update(_likely_classes(posterior[i]))
     fulfils = _outcome_fulfilment(bundle.verifier, [(queries[i].task, history[i]) for i in steer], outcomes,
-                                  options.abstain_threshold) if outcomes else {}
+                                  options.abstain_threshold, wanted) if outcomes else {}
     classes = {i: fulfils[(queries[i].task, history[i])] for i in steer} if fulfils else {}
     p_success = {i: c.p_success for i, c in checked.items()}
     for i in steer:
-        if fulfils and i not in posterior:
-            posterior[i] = _posterior(bundle, latents[i])
         if i in readout:  # the readout's chance of fulfilling the task (after the history)
             p_success[i] = _expected_fulfilment(posterior[i], classes[i].p_success)
     if bundle.verifier.choice_from_judge:  # one verifier pass per decision

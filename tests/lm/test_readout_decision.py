@@ -76,3 +76,23 @@ def test_a_decision_that_asks_for_narrations_decodes_them(cup):
         hook.remove()
     assert calls, "the narrations were not decoded"
     assert all(c.narration.strip() for c in decision.candidates)
+
+
+def test_only_the_classes_a_candidate_may_reach_are_judged_and_the_rest_moves_p_by_under_a_hundredth(cup):
+    from models import steering
+
+    outcomes = cup.narrator.outcome_narrations(DEFAULT_OPTIONS.narration_tokens)
+    task = "Lift the mug, holding it by its ear."  # judged nowhere else in this module
+    r = request(cup, 11)
+    decision = run_batch(cup, [Query("steer", task, r["observation"], r["plans"], k=6)])[0]
+    latents = torch.from_numpy(np.stack([c.latents for c in decision.candidates]))
+    posterior = _posterior(cup, latents)
+    memo = steering._FULFILMENT[cup.verifier][((task, ()), tuple(outcomes), DEFAULT_OPTIONS.abstain_threshold)]
+    judged = set(torch.nonzero(~memo.p_success.isnan()).flatten().tolist())
+    assert judged == steering._likely_classes(posterior)
+    left_out = sorted(set(range(len(outcomes))) - judged)
+    assert (posterior[:, left_out].sum(-1) < 1 - steering.COVERAGE + 1e-6).all()
+    full = _outcome_fulfilment(cup.verifier, [(task, ())], outcomes, DEFAULT_OPTIONS.abstain_threshold)
+    assert not full[(task, ())].p_success.isnan().any()  # asked for every class: the rest judged now
+    exact = _expected_fulfilment(posterior, full[(task, ())].p_success)
+    assert np.allclose([c.p_success for c in decision.candidates], exact, atol=1 - steering.COVERAGE)
