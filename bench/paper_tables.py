@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+from dataclasses import replace
 from pathlib import Path
 
 from bench.harness import ServerProcess, load_bundle
 from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
-from models.options import DEFAULT_K
+from models.options import DEFAULT_K, DEFAULT_OPTIONS
 
 
 def steering(task: str, specs, choosers: dict[str, str], trials: int, service_trials: int, seed: int,
@@ -73,12 +74,15 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
     narrator), so that a miss can be put on the narrator or on the verifier."""
     import torch
 
+    from models.steering import readout_p_success
     from sim.classifier_baseline import success_labels
     from training.data import load_episodes
     from training.vqa import held_out_narrated
 
     bundle = load_bundle(bundle_dir)  # as `forewarn serve` loads it
     test, narrations = held_out_narrated(bundle, data)
+    options = replace(DEFAULT_OPTIONS, abstain_threshold=threshold)
+    readout = bool(bundle.narrator.outcome_narrations(options.narration_tokens))
     episodes = {e.name: e for e in load_episodes(data, list(bundle.world_model.cfg.cameras))}
     rows = []
     for spec in specs:
@@ -87,15 +91,19 @@ def failure_monitor(data: Path, bundle_dir: Path, specs, threshold: float) -> li
             idx = seen.get(name, 0)
             labels.append(success_labels([episodes[name]], spec)[idx])
             seen[name] = idx + 1
-        scores = {}
-        for source, texts in (("narrated", narrations), ("ground_truth", test.narrations)):
-            p = torch.cat([bundle.verifier.judge(spec.description, texts[i:i + 8]) for i in range(0, len(texts), 8)])
-            scores[source] = _monitor_scores((so_far(p.tolist(), test.episodes) >= threshold).long().tolist(), labels)
+        p_success = {source: torch.cat([bundle.verifier.judge(spec.description, texts[i:i + 8])
+                                        for i in range(0, len(texts), 8)])
+                     for source, texts in (("narrated", narrations), ("ground_truth", test.narrations))}
+        if readout:
+            p_success["readout"] = readout_p_success(bundle, spec.description, test.latents, options)
+        scores = {source: _monitor_scores((so_far(p.tolist(), test.episodes) >= threshold).long().tolist(), labels)
+                  for source, p in p_success.items()}
         rows.append({"spec": spec.name, "split": spec.split, "windows": len(labels), "positives": sum(labels),
                      **scores["narrated"], "ground_truth_narrations": scores["ground_truth"]})
-        g = scores["ground_truth"]
-        print(f"monitor {spec.name:18} acc {rows[-1]['accuracy']:.2f} TPR {rows[-1]['tpr']} TNR {rows[-1]['tnr']}; "
-              f"on ground-truth narrations acc {g['accuracy']:.2f} TPR {g['tpr']} TNR {g['tnr']}", flush=True)
+        if readout:
+            rows[-1]["readout"] = scores["readout"]
+        print(f"monitor {spec.name:18} " + "; ".join(f"{source} acc {s['accuracy']:.2f} TPR {s['tpr']} TNR {s['tnr']}"
+                                                     for source, s in scores.items()), flush=True)
     return rows
 
 
@@ -111,19 +119,39 @@ def markdown(task: str, steer_rows: list[dict], monitor_rows: list[dict], meta: 
     f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     monitor = []
     for r in monitor_rows:
-        g = r.get("ground_truth_narrations") or {}
+        g, o = r.get("ground_truth_narrations") or {}, r.get("readout")
         monitor.append({"spec": f"{r['spec']} ({r['split']})", "windows": r["windows"], "positives": r["positives"],
                         "accuracy": f(r["accuracy"]), "TPR": f(r["tpr"]), "TNR": f(r["tnr"]),
+                        **({"readout: accuracy": f(o["accuracy"]), "readout: TPR": f(o["tpr"]),
+                            "readout: TNR": f(o["tnr"])} if o else {}),
                         "verifier alone: accuracy": f(g.get("accuracy")), "verifier alone: TPR": f(g.get("tpr")),
                         "verifier alone: TNR": f(g.get("tnr"))})
     bundle = f" with {meta['bundle_id']}" if meta.get("bundle_id") else ""
     title = (f"{task}: steering success{bundle} (trials per cell as given, seed {meta['seed']}, "
              f"N={meta['samples']} plans -> K={DEFAULT_K}"
              f"{'' if meta.get('weigh_outcomes', True) else '; FOREWARN chooses by the narrations alone'})")
-    return document(title, table(list(steering.values())), *timings,
-                    "# failure monitor (held-out test episodes; the narrator's narrations of imagined latents, and "
-                    "beside them the verifier alone on the windows' ground-truth narrations)",
+    return document(title, table(list(steering.values())) if steering else "", *timings,
+                    "# failure monitor (held-out test episodes; the narrator's narrations of imagined latents; "
+                    "where the narrator has a readout, the readout's class posterior over the classes' verdicts, "
+                    "as a steer decision reads it; and the verifier alone on the windows' ground-truth narrations)",
                     table(monitor) if monitor else "")
+
+
+def served_steering(args: argparse.Namespace, specs) -> list[dict]:
+    """The steering table, FOREWARN answered by a real `forewarn serve` of the bundle."""
+    service = ServerProcess(args.bundle, server_id="paper-tables",
+                            settings={"max_plans": 256, "torch_threads": args.torch_threads,
+                                      "weigh_outcomes": not args.no_weigh_outcomes}).start()
+    try:
+        service.wait_ready(300)
+        choosers = {"base policy": "base", "FOREWARN": service.url}
+        if args.classifier:
+            choosers["Classifier-Dyn-Latent"] = f"classifier:{args.classifier}"
+        choosers["oracle"] = "oracle"
+        return steering(args.task, specs, choosers, args.trials, args.service_trials or args.trials, args.seed,
+                        args.deadline_ms)
+    finally:
+        service.stop()
 
 
 def main() -> int:
@@ -138,6 +166,7 @@ def main() -> int:
     add_arguments(p, seed=0)
     p.add_argument("--threshold", type=float, default=0.5, help="judge p_success >= this is 'acceptable'")
     p.add_argument("--skip-monitor", action="store_true")
+    p.add_argument("--skip-steering", action="store_true", help="the failure monitor only")
     # one by default: on a shared 2-core machine a second thread spins against other work (10x slower)
     p.add_argument("--torch-threads", type=int, default=1, help="the served bundle's torch threads")
     p.add_argument("--deadline-ms", type=float, default=60_000, help="per steer request (60 s at most)")
@@ -150,19 +179,7 @@ def main() -> int:
     from sim.spec import shipped_specs
 
     specs = sorted(shipped_specs(args.task), key=lambda s: s.split != "training")
-    service = ServerProcess(args.bundle, server_id="paper-tables",
-                            settings={"max_plans": 256, "torch_threads": args.torch_threads,
-                                      "weigh_outcomes": not args.no_weigh_outcomes}).start()
-    try:
-        service.wait_ready(300)
-        choosers = {"base policy": "base", "FOREWARN": service.url}
-        if args.classifier:
-            choosers["Classifier-Dyn-Latent"] = f"classifier:{args.classifier}"
-        choosers["oracle"] = "oracle"
-        steer_rows = steering(args.task, specs, choosers, args.trials, args.service_trials or args.trials, args.seed,
-                              args.deadline_ms)
-    finally:
-        service.stop()
+    steer_rows = [] if args.skip_steering else served_steering(args, specs)
     monitor_rows = [] if args.skip_monitor else failure_monitor(args.data or Path(f"data/{args.task}.hdf5"),
                                                                args.bundle, specs, args.threshold)
     manifest = Bundle.read_manifest(args.bundle)

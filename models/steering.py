@@ -366,6 +366,19 @@ def run_batch(bundle: Bundle, queries: Sequence[Query], options: SteerOptions = 
     return out
 
 
+def readout_p_success(bundle: Bundle, task: str, latents: torch.Tensor, options: SteerOptions = DEFAULT_OPTIONS,
+                      history: Sequence[str] = ()) -> torch.Tensor:
+    """[N] each latent window's chance of fulfilling `task` as a steer decision reads it from the readout
+    (the class posterior over the classes' verdicts, nothing decoded), for a bundle whose narrator has a
+    readout: what abstention and the failure monitor see."""
+    outcomes = bundle.narrator.outcome_narrations(options.narration_tokens)
+    posterior = _posterior(bundle, latents)
+    judged = (task, tuple(history))
+    fulfils = _outcome_fulfilment(bundle.verifier, [judged], outcomes, options.abstain_threshold,
+                                  {judged: _likely_classes(posterior)})
+    return _expected_fulfilment(posterior, fulfils[judged].p_success)
+
+
 def steer(bundle: Bundle, observation: Observation, plans: np.ndarray, task: str, k: int = DEFAULT_K,
           options: SteerOptions = DEFAULT_OPTIONS, history: Sequence[str] | None = None,
           reached: float = 0.0) -> Decision:

@@ -12,7 +12,7 @@ import torch
 
 from models.bundle import Bundle
 from models.options import DEFAULT_OPTIONS
-from models.steering import Query, _expected_fulfilment, _outcome_fulfilment, _posterior, run_batch
+from models.steering import Query, _expected_fulfilment, _outcome_fulfilment, _posterior, readout_p_success, run_batch
 
 CUP = Path(__file__).resolve().parents[2] / "bundles" / "cup"
 TASK = "pick up the cup by its handle and keep it upright"
@@ -56,11 +56,10 @@ def test_a_readout_decision_decodes_nothing_and_chooses_as_decoding_does(cup):
         assert readout.chosen == decoded.chosen
         assert [c.members for c in readout.candidates] == [c.members for c in decoded.candidates]
         latents = torch.from_numpy(np.stack([c.latents for c in readout.candidates]))
-        posterior = _posterior(cup, latents)
-        fulfils = _outcome_fulfilment(cup.verifier, [(TASK, ())], outcomes, DEFAULT_OPTIONS.abstain_threshold)
-        expected = _expected_fulfilment(posterior, fulfils[(TASK, ())].p_success)
-        for c, likeliest, p in zip(readout.candidates, posterior.argmax(-1).tolist(), expected.tolist(), strict=True):
-            assert c.narration == outcomes[likeliest]
+        expected = readout_p_success(cup, TASK, latents)  # what the failure monitor reads
+        likeliest = _posterior(cup, latents).argmax(-1).tolist()
+        for c, cls, p in zip(readout.candidates, likeliest, expected.tolist(), strict=True):
+            assert c.narration == outcomes[cls]
             assert c.p_success == pytest.approx(p, abs=1e-5)
             assert c.ok == (p >= DEFAULT_OPTIONS.abstain_threshold)
             assert (c.violated is None) == c.ok
