@@ -79,6 +79,24 @@ def agreement(base: list[dict], new: list[dict]) -> dict:
                                                                    "new": sum(b["abstain"] for b in new)}}
 
 
+def under_load_with_priority(bundle: Path, requests: list[dict], nice: int, load_threads: int) -> dict:
+    """This tree served at nice `nice`: its p50 beside the competing job against its own quiet p50, on the
+    same requests."""
+    server = ServerProcess(bundle, server_id="new-priority", settings={**SETTINGS, "cpu_priority": nice}).start()
+    try:
+        server.wait_ready(900)
+        client = Client(server.url, encoding="msgpack", timeout_s=3600, retries=0)
+        client.request("steer", requests[0])
+        quiet = side_by_side({"new": client}, requests)["new"]
+        with competing_load(load_threads):
+            loaded = side_by_side({"new": client}, requests)["new"]
+        client.close()
+    finally:
+        server.stop()
+    return {"cpu_priority": nice, "load_threads": load_threads, "p50_ms": statistics.median(ms for ms, _ in loaded),
+            "quiet_p50_ms_same_requests": statistics.median(ms for ms, _ in quiet)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", required=True, help="the commit to compare with (e.g. the last release)")
@@ -88,6 +106,8 @@ def main() -> int:
                         help="requests this tree also answers with every narration decoded (return.narrations)")
     parser.add_argument("--load-threads", type=int, default=2, help="threads the competing job keeps busy")
     parser.add_argument("--concurrency", type=int, default=16, help="concurrent clients of the throughput run")
+    parser.add_argument("--cpu-priority", type=int, help="also measure this tree beside the job served at this "
+                        "nice value (`forewarn serve --cpu-priority`; below 0 needs root or CAP_SYS_NICE)")
     args = parser.parse_args()
 
     bundle = load_bundle(args.bundle)
@@ -95,9 +115,10 @@ def main() -> int:
     del bundle
     rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=REPO, capture_output=True, text=True,
                          check=True).stdout.strip()
-    print(f"{len(requests)} requests ({origin}); baseline {rev} against this tree; {cpu_name()}", flush=True)
+    cpu = cpu_name()
+    print(f"{len(requests)} requests ({origin}); baseline {rev} against this tree; {cpu}", flush=True)
     result: dict = {"bundle": str(args.bundle.relative_to(REPO) if args.bundle.is_relative_to(REPO) else args.bundle),
-                    "requests": origin, "baseline": rev, "cpu": cpu_name(), "torch_threads": SETTINGS["torch_threads"],
+                    "requests": origin, "baseline": rev, "cpu": cpu, "torch_threads": SETTINGS["torch_threads"],
                     "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     with tempfile.TemporaryDirectory(prefix="forewarn-baseline-") as tmp:
         servers = {"baseline": ServerProcess(args.bundle, server_id="baseline", settings=SETTINGS,
@@ -133,6 +154,10 @@ def main() -> int:
                                            "server_ms": {s: statistics.median(d["timings_ms"][s] for _, d in runs)
                                                          for s in STAGES}}
                                     for name, runs in loaded.items()}
+            if args.cpu_priority is not None:
+                print(f"  this tree at nice {args.cpu_priority}, quiet and beside the job ...", flush=True)
+                result["under_load_with_priority"] = under_load_with_priority(
+                    args.bundle, requests[:args.load_requests], args.cpu_priority, args.load_threads)
             result["throughput"] = {}
             for name, s in servers.items():
                 print(f"  {name}: throughput, 1 and {args.concurrency} clients ...", flush=True)
@@ -170,6 +195,11 @@ def markdown(r: dict) -> str:
         rows.append({"": f"{name}: p50 beside a {u['load_threads']}-thread job (ms) / its quiet p50",
                      name: f"{u['p50_ms']:.0f} / {u['quiet_p50_ms_same_requests']:.0f} = "
                            f"{u['p50_ms'] / u['quiet_p50_ms_same_requests']:.2f}x"})
+    if "under_load_with_priority" in r:
+        u = r["under_load_with_priority"]
+        rows.append({"": f"new at nice {u['cpu_priority']} (`--cpu-priority`): p50 beside the job (ms) / its quiet p50",
+                     "new": f"{u['p50_ms']:.0f} / {u['quiet_p50_ms_same_requests']:.0f} = "
+                            f"{u['p50_ms'] / u['quiet_p50_ms_same_requests']:.2f}x"})
     for name in ("baseline", "new"):
         one, many = tp[name]["one"], tp[name]["many"]
         rows.append({"": f"{name}: throughput, {many['concurrency']} clients / 1 client (req/s)",

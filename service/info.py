@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 
 from . import API_VERSION, __version__
@@ -49,6 +50,7 @@ def service_info(engine, settings: Settings, bridge=None) -> dict:
         "zenoh": bridge.status() if bridge is not None else None,
         "device": str(engine.pipeline.device),
         "torch_threads": settings.cpu_threads(),
+        "nice": os.getpriority(os.PRIO_PROCESS, 0),  # this thread's: `forewarn serve --cpu-priority` sets all
         "versions": {"python": platform.python_version(), "torch": _version("torch"),
                      "transformers": _version("transformers"), "forewarn": _version("forewarn") or __version__},
     }

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import types
 import typing
@@ -92,6 +93,13 @@ def head_timeout_protocol(timeout_s: float):
     return HeadTimeoutH11
 
 
+def set_cpu_priority(nice: int) -> None:
+    """Every thread's nice value: on Linux it is a thread's own, and only threads started later inherit it."""
+    threads = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    for tid in threads:
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -110,6 +118,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"forewarn serve: no bundle at {settings.bundle} (bundle.json missing). Train one with "
               "`forewarn train-narrator`, or pass --bundle DIR / FOREWARN_BUNDLE.", file=sys.stderr)
         return 2
+    if settings.cpu_priority is not None:
+        try:
+            set_cpu_priority(settings.cpu_priority)
+        except PermissionError:
+            print(f"forewarn serve: cpu_priority {settings.cpu_priority} (below the current nice value "
+                  f"{os.getpriority(os.PRIO_PROCESS, 0)}) needs root or CAP_SYS_NICE, e.g. "
+                  "`docker run --cap-add SYS_NICE`", file=sys.stderr)
+            return 2
     configure(args.log_level, args.log_format)
     app = create_server(settings)
     engine = app.state.engine

@@ -56,6 +56,10 @@ class Settings(ModelSettings):
                                       "the usable cores (affinity, container CPU limit) / replicas_per_host")
     replicas_per_host: int = Field(1, ge=1, description="replicas sharing this machine's cores (the default "
                                    "torch_threads divides the cores among them, so that none oversubscribes)")
+    cpu_priority: int | None = Field(None, ge=-20, le=19, description="the server's nice value, set on every "
+                                     "thread at start: below 0 keeps decisions fast beside other work on the robot's "
+                                     "computer, and needs root or CAP_SYS_NICE (docker run --cap-add SYS_NICE); "
+                                     "default: the one it was started with")
 
     # HTTP
     host: str = "0.0.0.0"

@@ -26,6 +26,18 @@ def _env() -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in paths if p), "HF_HUB_OFFLINE": "1"}
 
 
+def thread_nice(pid: int) -> dict[int, int]:
+    """Each thread's nice value (field 19 of /proc/PID/task/TID/stat)."""
+    nice = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:  # the thread ended
+            continue
+        nice[int(tid)] = int(stat.rsplit(")", 1)[1].split()[16])
+    return nice
+
+
 def test_openapi_yaml_matches_the_app():
     from cli.openapi import render
 
@@ -72,15 +84,19 @@ def test_draining_server_answers_503_and_finishes_in_flight_work(make_server, rn
 
 def test_serve_process_serves_then_shuts_down_gracefully_on_sigterm(bundle, free_port):
     port, zport = free_port(), free_port()
+    nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + 3)  # raising one's nice value needs no privilege
     proc = subprocess.Popen(
         [sys.executable, "-m", "cli.main", "serve", "--bundle", str(bundle.path), "--host", "127.0.0.1",
          "--port", str(port), "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--no-multicast", "--torch-threads", "1",
-         "--server-id", "proc-1"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         "--server-id", "proc-1", "--cpu-priority", str(nice)],
+        cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
         wait_ready(url, 90, lambda: None if proc.poll() is None else proc.communicate()[1][-2000:])
         info = httpx.get(f"{url}/info").json()
         assert info["server_id"] == "proc-1" and info["zenoh"]["state"] == "open" and info["torch_threads"] == 1
+        assert info["nice"] == nice
+        assert set(thread_nice(proc.pid).values()) == {nice}, "a thread of the server kept another priority"
         synth = __import__("forewarn_client.cli", fromlist=["synth_requests"]).synth_requests(info, 1, 24, "t", 0)
         body = codec.encode_msgpack(synth[0])
         answers: list[httpx.Response] = []
