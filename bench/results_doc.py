@@ -25,7 +25,7 @@ LINK = "../bench/results"  # the results folder as seen from docs/
 GROUPS = (
     ("Service latency and load", ("decision_speed_*", "service-*", "bundle_latency_*", "episode_latency*", "load*",
                                   "capacity_*")),
-    ("Cup and Fork steering", ("paper_tables_*", "closed_loop_*", "scene_shift_*")),
+    ("Cup and Fork steering", ("paper_tables_*", "monitor_*", "closed_loop_*", "scene_shift_*")),
     ("Narration", ("narration_*", "ceiling_*", "bounce_predictability*")),
     ("Requirements", ("requirements_*",)),
     ("Sensitivity", ("sensitivity_*",)),
