@@ -45,6 +45,7 @@ def true_steps(env: So101, plans: np.ndarray) -> list[str]:
 
 
 CHOOSERS = ("random", "fits", "furthest", "context")
+JUDGED = ("verifier", "verifier_context")  # these read --cross-encoder
 
 
 def pick(chooser: str, description: str, history: list[str], steps: list[str], rng: np.random.Generator) -> int:
@@ -116,12 +117,16 @@ def main() -> None:
         "cross_encoder": "a cross-encoder directory; without it only the truth-reading choosers run",
         "name": "results file: bench/results/so101_ceiling_<name>.json",
         "seed": "the closed loop's seeds, as examples.so101.run"})
-    p.add_argument("--choosers", nargs="+", default=list(CHOOSERS), choices=CHOOSERS)
+    p.add_argument("--choosers", nargs="+", choices=CHOOSERS + JUDGED,
+                   help="default: the truth-reading ones, and with --cross-encoder both judged ones")
     p.add_argument("--descriptions", nargs="+", default=list(SCORED)[:3], choices=list(SCORED))
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step budget")
     args = p.parse_args()
     torch.set_num_threads(1)
-    judged = None
+    choosers = args.choosers or list(CHOOSERS) + (list(JUDGED) if args.cross_encoder else [])
+    if set(choosers) & set(JUDGED) and not args.cross_encoder:
+        p.error(f"{', '.join(JUDGED)} need --cross-encoder")
+    judged, verifier = None, None
     if args.cross_encoder:
         from models.verifiers.cross_encoder import CrossEncoder
 
@@ -132,12 +137,9 @@ def main() -> None:
     result = {"source": str(args.cross_encoder), "trials": args.trials, "samples": args.samples, "seed": args.seed,
               "max_steps": args.max_steps, "descriptions": {}}
     for d in args.descriptions:
-        row = {c: closed_loop(d, c, None, args.trials, args.samples, args.seed, max_steps=args.max_steps)
-               for c in args.choosers}
-        if judged:
-            for c in ("verifier", "verifier_context"):
-                row[c] = closed_loop(d, c, judged[d], args.trials, args.samples, args.seed, max_steps=args.max_steps,
-                                     verifier=verifier)
+        row = {c: closed_loop(d, c, judged[d] if c in JUDGED else None, args.trials, args.samples, args.seed,
+                              max_steps=args.max_steps, verifier=verifier if c in JUDGED else None)
+               for c in choosers}
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)
     write(RESULTS / f"so101_ceiling_{args.name}.json", result)
