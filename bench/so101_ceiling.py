@@ -72,34 +72,44 @@ def judged_in_context(verifier, description: str, history: list[str], steps: lis
 
 
 def closed_loop(description: str, chooser: str, p_success: dict[str, float] | None, trials: int, samples: int,
-                seed: int, threshold: float = 0.5, max_steps: int = MAX_STEPS, verifier=None) -> dict:
+                seed: int, threshold: float = 0.5, max_steps: int = MAX_STEPS, verifier=None,
+                record_fallback: bool = True) -> dict:
+    """`record_fallback` False: a step the policy chose because the verifier accepted none is left out of
+    the history the verifier reads next, as the service's episode leaves out what it did not choose."""
     env = So101(seed=seed, max_steps=max_steps)
     policy = ModePolicy(env, seed=seed)
     rng = np.random.default_rng(seed)
     picked, results, episodes = Counter(), [], []
     history: list[str] = []
+    carried: list[str] = []  # the history the verifier reads
     offered: list[dict[str, int]] = []  # each decision's candidate steps: what a trace needs
 
     def choose(_observation) -> np.ndarray:
         plans = policy.sample(samples)
         steps = true_steps(env, plans)
+        fell_back = False
         if chooser == "verifier":
             p = [p_success[s] for s in steps]
-            i = int(np.argmax(p)) if max(p) >= threshold else 0
+            fell_back = max(p) < threshold
+            i = 0 if fell_back else int(np.argmax(p))
         elif chooser == "verifier_context":
-            p = judged_in_context(verifier, description, history, steps)
+            p = judged_in_context(verifier, description, carried, steps)
             ok = [n for n, x in enumerate(p) if x >= threshold]
+            fell_back = not ok
             i = max(ok, key=lambda n: (PROGRESS[steps[n]], p[n])) if ok else 0
         else:
             i = pick(chooser, description, history, steps, rng)
         picked[f"{policy.candidates[i][0]}->{steps[i]}"] += 1
         history.append(steps[i])
+        if record_fallback or not fell_back:
+            carried.append(steps[i])
         offered.append(dict(Counter(steps)))
         return plans[i]
 
     try:
         for _ in tqdm(range(trials), desc=f"{chooser}: {description[:40]}", leave=False):
             history.clear()
+            carried.clear()
             offered.clear()
             states, _ = episode(env, policy, choose, see=False)
             results.append(bool(SCORED[description](states)))
@@ -121,6 +131,8 @@ def main() -> None:
                    help="default: the truth-reading ones, and with --cross-encoder both judged ones")
     p.add_argument("--descriptions", nargs="+", default=list(SCORED)[:3], choices=list(SCORED))
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step budget")
+    p.add_argument("--unrecorded-fallback", action="store_true",
+                   help="the judged choosers' fallback steps stay out of the history they read, as in the service")
     args = p.parse_args()
     torch.set_num_threads(1)
     choosers = args.choosers or list(CHOOSERS) + (list(JUDGED) if args.cross_encoder else [])
@@ -135,10 +147,11 @@ def main() -> None:
         judged = {d: dict(zip(steps, verifier.judge_many([(d, [NARRATIONS[s] for s in steps])])[0].tolist(),
                               strict=True)) for d in args.descriptions}
     result = {"source": str(args.cross_encoder), "trials": args.trials, "samples": args.samples, "seed": args.seed,
-              "max_steps": args.max_steps, "descriptions": {}}
+              "max_steps": args.max_steps, "fallback_recorded": not args.unrecorded_fallback, "descriptions": {}}
     for d in args.descriptions:
         row = {c: closed_loop(d, c, judged[d] if c in JUDGED else None, args.trials, args.samples, args.seed,
-                              max_steps=args.max_steps, verifier=verifier if c in JUDGED else None)
+                              max_steps=args.max_steps, verifier=verifier if c in JUDGED else None,
+                              record_fallback=not args.unrecorded_fallback)
                for c in choosers}
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)

@@ -18,8 +18,8 @@ import time
 from forewarn_client import Client, SteeredPolicy
 
 from examples.so101.env import MAX_STEPS, SimState, So101
-from examples.so101.outcomes import SCORED, TRAINING_TASK
-from examples.so101.policy import ModePolicy
+from examples.so101.outcomes import NARRATIONS, SCORED, TRAINING_TASK, segment_category
+from examples.so101.policy import HORIZON, ModePolicy
 
 
 def episode(env: So101, policy: ModePolicy, choose, see: bool = True) -> tuple[list[SimState], list[str]]:
@@ -39,36 +39,53 @@ def episode(env: So101, policy: ModePolicy, choose, see: bool = True) -> tuple[l
 
 
 def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, samples: int = 32, seed: int = 1000,
-        image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0, episodes: bool = True) -> dict:
+        image_size: int = 64, max_steps: int = MAX_STEPS, timeout_s: float = 30.0, episodes: bool = True,
+        k: int | None = None) -> dict:
     """Success rate over `trials` episodes (seeds seed, seed + 1, ...: the same scenes for every
     description and for the base policy); `server` None runs the base policy alone. Without `episodes`
-    each chunk is steered on its own (no episode travels with the requests)."""
+    each chunk is steered on its own (no episode travels with the requests). `k`: the modes each decision
+    judges (None: the service's default)."""
     if description not in SCORED:
         raise ValueError(f"unknown description {description!r}; scored descriptions: {list(SCORED)}")
     succeeded = SCORED[description]
     env = So101(seed=seed, image_size=image_size, max_steps=max_steps)
     policy = ModePolicy(env, seed=seed)
     client = Client(server, timeout_s=timeout_s, retries=1) if server else None
-    steered = (SteeredPolicy(lambda observation: policy.sample(samples), description, client, episodes=episodes)
+    steered = (SteeredPolicy(lambda observation: policy.sample(samples), description, client, k=k,
+                             episodes=episodes)
                if client else None)
-    results, modes, t0 = [], [], time.time()
+    results, modes, traces, t0 = [], [], [], time.time()
+    step_of = {text: step for step, text in NARRATIONS.items()}
+    sources: list[str] = []  # per decision: "service", or "fallback" (left out of the episode)
+
+    def steer(observation):
+        plan = steered(observation)
+        sources.append(steered.last.source)
+        return plan
+
     try:
         for trial in range(trials):
             if steered:
                 steered.reset()
-            states, chosen = episode(env, policy, steered or (lambda observation: policy.sample(1)[0]),
+            sources.clear()
+            states, chosen = episode(env, policy, steer if steered else (lambda observation: policy.sample(1)[0]),
                                      see=bool(steered))
             results.append(bool(succeeded(states)))
             modes.append(chosen)
+            # what was executed, beside what the episode the service signed says was (a trace for failures)
+            carried = [step_of.get(s["narration"], s["narration"]) for s in (steered.episode or {}).get("steps", [])
+                       ] if steered else []
+            traces.append({"executed": [segment_category(states[i * HORIZON:(i + 1) * HORIZON + 1])
+                                        for i in range(len(chosen))], "sources": list(sources), "episode": carried})
             print(f"trial {trial}: {'success' if results[-1] else 'failure'} ({' '.join(chosen)})", flush=True)
     finally:
         env.close()
         if client:
             client.close()
-    return {"description": description, "steered": bool(server), "episodes": bool(server) and episodes,
+    return {"description": description, "steered": bool(server), "episodes": bool(server) and episodes, "k": k,
             "trials": trials, "successes": sum(results),
             "success_rate": sum(results) / trials, "decisions": dict(steered.counts) if steered else None,
-            "modes": modes, "seconds": round(time.time() - t0, 1)}
+            "modes": modes, "traces": traces, "seconds": round(time.time() - t0, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,14 +98,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--samples", type=int, default=32, help="plans the base policy samples per decision (with 16, "
                    "the step a description needs is missing from some decisions: bench.so101_ceiling)")
+    p.add_argument("--k", type=int, help="modes the service judges per decision (default: the service's)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--out", help="write the result as JSON here")
     args = p.parse_args(argv)
     if args.base == bool(args.server):
         p.error("give --server URL or --base")
     result = run(None if args.base else args.server, args.description, args.trials, args.samples, args.seed,
-                 episodes=not args.per_chunk)
-    print(json.dumps({k: v for k, v in result.items() if k != "modes"}))
+                 episodes=not args.per_chunk, k=args.k)
+    print(json.dumps({k: v for k, v in result.items() if k not in ("modes", "traces")}))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
