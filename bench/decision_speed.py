@@ -85,12 +85,11 @@ def under_load_with_priority(bundle: Path, requests: list[dict], nice: int, load
     server = ServerProcess(bundle, server_id="new-priority", settings={**SETTINGS, "cpu_priority": nice}).start()
     try:
         server.wait_ready(900)
-        client = Client(server.url, encoding="msgpack", timeout_s=3600, retries=0)
-        client.request("steer", requests[0])
-        quiet = side_by_side({"new": client}, requests)["new"]
-        with competing_load(load_threads):
-            loaded = side_by_side({"new": client}, requests)["new"]
-        client.close()
+        with Client(server.url, encoding="msgpack", timeout_s=3600, retries=0) as client:
+            client.request("steer", requests[0])
+            quiet = side_by_side({"new": client}, requests)["new"]
+            with competing_load(load_threads):
+                loaded = side_by_side({"new": client}, requests)["new"]
     finally:
         server.stop()
     return {"cpu_priority": nice, "load_threads": load_threads, "p50_ms": statistics.median(ms for ms, _ in loaded),
@@ -190,16 +189,17 @@ def markdown(r: dict) -> str:
         {"": f"new with every narration decoded (`return.narrations`), p50 / p95 (ms), {r['decoded']['requests']} "
              "requests", "new": f"{r['decoded']['end_to_end_ms']['median']:.0f} / "
                                 f"{r['decoded']['end_to_end_ms']['p95']:.0f}"}]
+    def load_ratio(u: dict) -> str:
+        return f"{u['p50_ms']:.0f} / {u['quiet_p50_ms_same_requests']:.0f} = " \
+               f"{u['p50_ms'] / u['quiet_p50_ms_same_requests']:.2f}x"
+
     for name in ("baseline", "new"):
-        u = load[name]
-        rows.append({"": f"{name}: p50 beside a {u['load_threads']}-thread job (ms) / its quiet p50",
-                     name: f"{u['p50_ms']:.0f} / {u['quiet_p50_ms_same_requests']:.0f} = "
-                           f"{u['p50_ms'] / u['quiet_p50_ms_same_requests']:.2f}x"})
+        rows.append({"": f"{name}: p50 beside a {load[name]['load_threads']}-thread job (ms) / its quiet p50",
+                     name: load_ratio(load[name])})
     if "under_load_with_priority" in r:
         u = r["under_load_with_priority"]
         rows.append({"": f"new at nice {u['cpu_priority']} (`--cpu-priority`): p50 beside the job (ms) / its quiet p50",
-                     "new": f"{u['p50_ms']:.0f} / {u['quiet_p50_ms_same_requests']:.0f} = "
-                            f"{u['p50_ms'] / u['quiet_p50_ms_same_requests']:.2f}x"})
+                     "new": load_ratio(u)})
     for name in ("baseline", "new"):
         one, many = tp[name]["one"], tp[name]["many"]
         rows.append({"": f"{name}: throughput, {many['concurrency']} clients / 1 client (req/s)",

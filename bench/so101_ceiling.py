@@ -149,9 +149,8 @@ def main() -> None:
     result = {"source": str(args.cross_encoder), "trials": args.trials, "samples": args.samples, "seed": args.seed,
               "max_steps": args.max_steps, "fallback_recorded": not args.unrecorded_fallback, "descriptions": {}}
     for d in args.descriptions:
-        row = {c: closed_loop(d, c, judged[d] if c in JUDGED else None, args.trials, args.samples, args.seed,
-                              max_steps=args.max_steps, verifier=verifier if c in JUDGED else None,
-                              record_fallback=not args.unrecorded_fallback)
+        row = {c: closed_loop(d, c, judged and judged[d], args.trials, args.samples, args.seed,
+                              max_steps=args.max_steps, verifier=verifier, record_fallback=not args.unrecorded_fallback)
                for c in choosers}
         result["descriptions"][d] = row
         print(d, {k: v["success_rate"] for k, v in row.items()}, flush=True)

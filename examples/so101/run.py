@@ -73,8 +73,8 @@ def run(server: str | None, description: str = TRAINING_TASK, trials: int = 20, 
             results.append(bool(succeeded(states)))
             modes.append(chosen)
             # what was executed, beside what the episode the service signed says was (a trace for failures)
-            carried = [step_of.get(s["narration"], s["narration"]) for s in (steered.episode or {}).get("steps", [])
-                       ] if steered else []
+            signed = (steered.episode or {}).get("steps", []) if steered else []
+            carried = [step_of.get(s["narration"], s["narration"]) for s in signed]
             traces.append({"executed": [segment_category(states[i * HORIZON:(i + 1) * HORIZON + 1])
                                         for i in range(len(chosen))], "sources": list(sources), "episode": carried})
             print(f"trial {trial}: {'success' if results[-1] else 'failure'} ({' '.join(chosen)})", flush=True)
