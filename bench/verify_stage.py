@@ -9,6 +9,10 @@ narrations). Readings are interleaved request by request, so a busy machine slow
 bench/results/verify_stage.{json,md}.
 
     python -m bench.verify_stage --cross-encoder bundles/fork/verifier_cross_encoder --k 6
+
+`--encoder DIR` adds a row: the served reading on another pretrained encoder (a transformers model
+directory) with a fresh head, timed on the same requests. What a bigger encoder costs does not depend on
+its training, so this prices it before a retrain.
 """
 
 from __future__ import annotations
@@ -17,11 +21,12 @@ import argparse
 import random
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
 from bench.results import REQUIRED, RESULTS, add_arguments, document, table, write
-from models.verifiers.cross_encoder import REQUIREMENTS, CrossEncoder
+from models.verifiers.cross_encoder import READING, REQUIREMENTS, CrossEncoder
 from training import requirements_eval, sensitivity
 
 
@@ -52,15 +57,21 @@ def todays_stage(verifier: CrossEncoder, task: str, narrations: list[str]) -> to
         return verifier.logits([task] * len(narrations), narrations).sigmoid()
 
 
-def measure(verifier: CrossEncoder, reqs, repeats: int) -> dict[str, dict[str, list[float]]]:
-    verifier.eval()
-    times = {r: {"one phase": [], "episode": []} for r in (TODAY, *REQUIREMENTS)}
+def measure(verifier: CrossEncoder, reqs, repeats: int, others: dict[str, CrossEncoder] | None = None
+            ) -> dict[str, dict[str, list[float]]]:
+    """Per reading (and per other verifier, read as served), the milliseconds of each request."""
+    others = others or {}
+    for v in (verifier, *others.values()):
+        v.eval()
+    times = {r: {"one phase": [], "episode": []} for r in (TODAY, *REQUIREMENTS, *others)}
     for _ in range(repeats):
         for kind, task, narrations in reqs:
             for reading in times:
                 t0 = time.perf_counter()
                 if reading == TODAY:
                     todays_stage(verifier, task, narrations)
+                elif reading in others:
+                    others[reading].check_many([(task, narrations)])
                 else:
                     verifier.requirements = reading
                     verifier.check_many([(task, narrations)])
@@ -96,14 +107,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_arguments(p, cross_encoder=REQUIRED, k=6, requests=150)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--encoder", type=Path, help="also time the served reading on this pretrained encoder "
+                   "(a transformers model directory), with a fresh head")
     add_arguments(p, threads=1, seed=0, out=RESULTS / "verify_stage.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     verifier = CrossEncoder.load(args.cross_encoder)
     reqs = requests(args.k, args.seed, args.requests)
-    measure(verifier, reqs[:10], 1)  # warm-up
+    others = {f"{READING}, encoder {args.encoder.name}": CrossEncoder.create(args.encoder)} if args.encoder else {}
+    measure(verifier, reqs[:10], 1, others)  # warm-up
     result = {"k": args.k, "threads": args.threads, "source": str(args.cross_encoder), "requests": len(reqs),
-              "readings": summary(measure(verifier, reqs, args.repeats))}
+              "readings": summary(measure(verifier, reqs, args.repeats, others))}
     write(args.out, result, markdown(result))
 
 

@@ -396,9 +396,10 @@ def tiny_backbone(out_dir: Path, seed: int = 0, hidden: int = 64, layers: int = 
     return Path(out_dir)
 
 
-def make_tiny_bundle(out_dir: str | Path, seed: int = 0) -> Path:
+def make_tiny_bundle(out_dir: str | Path, seed: int = 0, action_horizon: int = 64) -> Path:
     """A complete valid bundle with a tiny random world model and a tiny random Llama LM (real SmolLM2
-    tokenizer), both adapters randomly initialised so that they change the logits: for fast tests."""
+    tokenizer), both adapters randomly initialised so that they change the logits: for fast tests
+    (`action_horizon`: the steps of a plan it takes)."""
     out_dir = Path(out_dir)
     torch.manual_seed(seed)
     world_model = WorldModel(WorldModelConfig.preset("tiny")).eval()
@@ -409,6 +410,6 @@ def make_tiny_bundle(out_dir: str | Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     lm = LatentLM.create(model, tokenizer, world_model.latent_dim, random_init=True)
     Bundle.write(out_dir, world_model, lm, name=f"tiny-{seed}", backbone=BACKBONE_DIR, backbone_dir=scratch,
-                 extra={"note": "random weights, for tests"})
+                 action_horizon=action_horizon, extra={"note": "random weights, for tests"})
     shutil.rmtree(scratch, ignore_errors=True)
     return out_dir

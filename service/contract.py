@@ -12,7 +12,6 @@ import json
 from dataclasses import astuple, dataclass, field
 from pathlib import Path
 
-import numpy as np
 from forewarn_wire import codec
 
 from .episode import episode_errors
@@ -92,12 +91,6 @@ def check_request(req: SteerRequest | NarrateRequest | VerifyRequest, spec: Mode
 
     errors = []
     obs = getattr(req, "observation", None)
-    proprio = getattr(obs, "proprio", None)
-    for loc, values in ((["body", "plans"], plans), (["body", "observation", "proprio"], proprio)):
-        beyond = np.argwhere(np.abs(values) > settings.max_abs_value) if values is not None else ()
-        if len(beyond):
-            errors.append(error_item(loc, f"values must lie within +-{settings.max_abs_value:g}, first beyond at "
-                                          f"index {[int(i) for i in beyond[0]]}"))
     if req.deadline_ms is not None and req.deadline_ms > settings.max_deadline_ms:
         errors.append(error_item(["body", "deadline_ms"], f"must be <= {settings.max_deadline_ms:g}"))
     episode = getattr(req, "episode", None)
@@ -143,7 +136,7 @@ def parse_request(endpoint: str, body: bytes, content_type: str, spec: ModelSpec
         obj = codec.decode(body, content_type)
     except codec.CodecError as e:
         raise field_problem(422, [error_item(["body", *e.loc], e.msg)]) from None
-    req = validate_request(endpoint, obj)
+    req = validate_request(endpoint, obj, settings.max_abs_value)
     check_request(req, spec, settings)
     return req
 

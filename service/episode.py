@@ -76,6 +76,16 @@ def answered(episode: Episode, decision, task: str, bundle_id: str, settings: Se
     """The episode a steer answer returns: the chosen candidate's narration appended, nothing when the
     decision abstained (the robot does not execute it)."""
     chosen = decision.candidates[decision.chosen]
-    step = None if decision.abstain else {"narration": chosen.narration, **(
+    step = None if decision.abstain else {"narration": step_narration(chosen.narration, settings), **(
         {"progress": round(chosen.progress, 4)} if chosen.progress is not None else {})}
     return advance(episode, step, task, bundle_id, settings)
+
+
+UNNARRATED = "(no narration)"
+
+
+def step_narration(narration: str, settings: Settings) -> str:
+    """The narration a step keeps: one the next request may send back (episode_errors refuses blank ones
+    and ones over max_task_chars), so a narrator's long or empty text never breaks the episode."""
+    text = narration.strip()[:settings.max_task_chars].strip()
+    return text if not is_blank(text) else UNNARRATED[:settings.max_task_chars]

@@ -20,6 +20,7 @@ from pydantic import (
     StrictInt,
     StrictStr,
     ValidationError,
+    ValidationInfo,
     WithJsonSchema,
     field_validator,
     model_validator,
@@ -65,10 +66,17 @@ def _holds_bool(nested: list, ndim: int) -> bool:
     return any(type(x) is bool for x in items)
 
 
-def _finite_float32(value: Any, ndim: int, what: str) -> np.ndarray:
+def _finite_float32(value: Any, ndim: int, what: str, info: ValidationInfo | None = None) -> np.ndarray:
+    """A float32 array; with `max_abs_value` in the validation context, one whose numbers as sent lie
+    within it (float32 would round 1000000.0000001 onto a bound of 1e6)."""
     arr = _number_array(value, ndim, what)
     if arr.dtype.kind == "b":  # a typed (msgpack) bool array
         raise PydanticCustomError("array", f"must be a {what} array of numbers, got booleans")
+    bound = (info.context or {}).get("max_abs_value") if info is not None else None
+    beyond = np.argwhere(np.abs(arr.astype(np.float64)) > bound) if bound is not None else ()
+    if len(beyond):
+        raise PydanticCustomError("bound", f"values must lie within +-{bound:g}, first beyond at index "
+                                           f"{[int(i) for i in beyond[0]]}")
     with np.errstate(over="ignore"):
         out = arr.astype(np.float32)
     bad = ~np.isfinite(out)
@@ -101,9 +109,9 @@ def _nested(depth: int, description: str, items: dict) -> dict:
 
 
 _NUM = {"type": "number"}
-Plans = Annotated[np.ndarray, PlainValidator(lambda v: _finite_float32(v, 3, "[N,T,A]")),
+Plans = Annotated[np.ndarray, PlainValidator(lambda v, info: _finite_float32(v, 3, "[N,T,A]", info)),
                   WithJsonSchema(_nested(3, "plans [N,T,A], float32, the robot's action space", _NUM))]
-Vector = Annotated[np.ndarray, PlainValidator(lambda v: _finite_float32(v, 1, "[D]")),
+Vector = Annotated[np.ndarray, PlainValidator(lambda v, info: _finite_float32(v, 1, "[D]", info)),
                    WithJsonSchema(_nested(1, "proprio [D], float32, robot units", _NUM))]
 Image = Annotated[np.ndarray, PlainValidator(_image),
                   WithJsonSchema(_nested(3, "image [H,W,3] uint8 RGB",
@@ -223,12 +231,13 @@ class VerifyRequest(_Task):
 REQUESTS: dict[str, type[_Request]] = {"steer": SteerRequest, "narrate": NarrateRequest, "verify": VerifyRequest}
 
 
-def validate_request(endpoint: str, body: Any) -> _Request:
-    """Body (decoded) -> request model; pydantic errors become one 422 naming every bad field."""
+def validate_request(endpoint: str, body: Any, max_abs_value: float | None = None) -> _Request:
+    """Body (decoded) -> request model; pydantic errors become one 422 naming every bad field (plans and
+    proprio values beyond +-max_abs_value among them)."""
     if not isinstance(body, dict):
         raise field_problem(422, [error_item(["body"], "must be an object")])
     try:
-        return REQUESTS[endpoint].model_validate(body)
+        return REQUESTS[endpoint].model_validate(body, context={"max_abs_value": max_abs_value})
     except ValidationError as e:
         raise field_problem(422, [error_item(["body", *err["loc"]], err["msg"])
                                   for err in e.errors(include_url=False)]) from None

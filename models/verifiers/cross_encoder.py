@@ -178,7 +178,10 @@ class CrossEncoder(nn.Module, Verifier):
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
             states = self.encoder(**batch).last_hidden_state
         mask = batch["attention_mask"].unsqueeze(-1).float()
-        second = batch["token_type_ids"].unsqueeze(-1).float() * mask  # the narration's tokens
+        # the narration's tokens: an encoder without token types (MPNet, RoBERTa) has them from the tokenizer
+        types = batch["token_type_ids"] if "token_type_ids" in batch else torch.tensor(
+            [[s == 1 for s in batch.sequence_ids(i)] for i in range(len(tasks))], device=self.device)
+        second = types.unsqueeze(-1).float() * mask
         first = mask - second
         states = states.float()
         t = (states * first).sum(1) / first.sum(1)

@@ -62,7 +62,7 @@ def small_bundle_dir(tmp_path_factory) -> Path:
     from models.world_model import PRESETS
 
     with mock.patch.dict(PRESETS["tiny"], image_size=16):
-        return make_tiny_bundle(tmp_path_factory.mktemp("reliability-small") / "tiny16")
+        return make_tiny_bundle(tmp_path_factory.mktemp("reliability-small") / "tiny16", action_horizon=8)
 
 
 @pytest.fixture(scope="session")

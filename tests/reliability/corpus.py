@@ -105,6 +105,11 @@ CASES: list[Bad] = [
     Bad("NaN literal in plans (JSON)", _steer(("plans",), [[[float("nan")] * 8] * 64], as_json=True), PLANS,
         content_type=JSON),
     Bad("float64 beyond float32", _steer(("plans",), np.full((2, 64, 8), 1e300)), PLANS),
+    # just over the +-1e6 bound as sent, on it once rounded to float32: the bound holds for the number sent
+    Bad("plan value just over the bound (JSON)", _steer(("plans",), [[[1000000.0000000001] * 8] * 64],
+                                                        as_json=True), PLANS, content_type=JSON),
+    Bad("proprio value just under -bound", _steer(("observation", "proprio"), np.full(8, -1000000.0000000001)),
+        PROPRIO),
     Bad("integer with 5000 digits (JSON)", lambda b: codec.encode_json(_with(b, "steer", ("k",), 1)).replace(
         b'"k":1', b'"k":' + b"9" * 5000), ["body"], content_type=JSON),
     # ---- images and proprio

@@ -53,6 +53,23 @@ def test_each_answer_returns_the_episode_with_its_chosen_step_appended(server, m
     assert len(episode["signature"]) == 64
 
 
+def test_a_narration_over_the_task_limit_is_clipped_so_the_episode_can_be_sent_back(make_server, make, rng):
+    """The tiny bundle's random narrator writes 8 tokens, longer than a 12-character limit: the step keeps
+    what the next request may carry, and each answer's episode is taken back."""
+    srv = make_server(abstain_threshold=0.0, max_task_chars=12, server_id="short-steps")
+    episode, narrations = {}, []
+    for _ in range(3):
+        r = steer(srv.url, make.steer(rng, task="lift the cup", episode=episode))
+        assert r.status_code == 200, r.text
+        answer = codec.decode_msgpack(r.content)
+        narrations.append(answer["candidates"][answer["chosen"]]["narration"])
+        episode = answer["episode"]
+    steps = [s["narration"] for s in episode["steps"]]
+    assert any(len(n) > 12 for n in narrations), narrations  # the case this checks happened
+    assert all(0 < len(s) <= 12 and s.strip() for s in steps), steps
+    assert all(n.strip().startswith(s.rstrip()) for n, s in zip(narrations, steps, strict=True)), (narrations, steps)
+
+
 def test_without_an_episode_the_answer_has_none(server, make, rng):
     answer = codec.decode_msgpack(steer(server.url, make.steer(rng)).content)
     assert "episode" not in answer and "candidates" in answer
