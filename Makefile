@@ -36,8 +36,11 @@ install: $(DEV_STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
+# the suite on TEST_WORKERS processes (pytest-xdist; each starts the servers its tests use): 2 cuts its
+# time by about 40% on a 2-core machine; TEST_WORKERS=0 runs it in one process
+TEST_WORKERS ?= 2
 test: $(DEV_STAMP) lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS)
 
 # BUNDLE selects another bundle: `make serve BUNDLE=bundles/fork` or a directory of your own
 BUNDLE ?= bundles/cup
